@@ -1,0 +1,5 @@
+import sys
+
+from eventad.cli import main
+
+sys.exit(main())

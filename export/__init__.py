@@ -1,0 +1,1 @@
+"""Export (torch): reference model, checkpoints, ONNX export, LUT baking, bundle writing."""

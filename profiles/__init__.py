@@ -1,0 +1,1 @@
+"""Chip profiles as TOML data (see docs/profiles.md)."""

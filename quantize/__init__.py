@@ -1,0 +1,1 @@
+"""Quantize: int8 variants of a bundle."""

@@ -1,0 +1,1 @@
+"""Runtime: numpy + onnxruntime execution of a bundle. Never imports torch."""

@@ -1,0 +1,1 @@
+"""Synthetic data: traffic scenes and the v2e video-to-events model (numpy + OpenCV, no torch)."""
