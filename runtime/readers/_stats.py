@@ -1,0 +1,98 @@
+"""Streamed summary statistics of an event stream (private helper of `EventSource.info`).
+
+Placeholder until ``eventad.runtime.stream_stats`` exists; the lead merges the two.
+
+Definitions (t in microseconds, W = ``window_us``, default 10 ms):
+- windows k = floor((t - t_first) / W), k = 0 .. K with K = floor((t_last - t_first) / W);
+  every window in that range counts, empty ones included (K + 1 windows);
+- rate of window k = n_k / (W * 1e-6) events per second;
+- rate_mean_ev_per_s = count / ((K + 1) W * 1e-6) (the mean of the window rates);
+- rate_p99_ev_per_s = the 99th percentile of the K + 1 window rates, numpy's default linear
+  interpolation;
+- on_fraction = (number of events with p = +1) / count.
+Memory: one count per non-empty window (empty windows are only counted), so O(min(count, K)).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+def _percentile_with_zeros(nonzero: np.ndarray, zeros: int, q: float) -> float:
+    """np.percentile(concat(zeros x 0, nonzero), q) (linear) without building the zeros."""
+    v = np.sort(nonzero)
+    n = zeros + len(v)
+    pos = q / 100.0 * (n - 1)
+    lo, hi = math.floor(pos), math.ceil(pos)
+
+    def at(i: int) -> float:
+        return 0.0 if i < zeros else float(v[i - zeros])
+
+    a, b = at(lo), at(hi)
+    return a + (b - a) * (pos - lo)
+
+
+class EventStats:
+    """Accumulates count, time range, bounds, polarity and per-window counts chunk by chunk."""
+
+    def __init__(self, window_us: int = 10_000) -> None:
+        if window_us < 1:
+            raise ValueError("window_us must be >= 1")
+        self.window_us = int(window_us)
+        self.count = 0
+        self.n_on = 0
+        self.t_first: int | None = None
+        self.t_last: int | None = None
+        self.bounds = [None, None, None, None]  # x_min, x_max, y_min, y_max
+        self._counts: list[np.ndarray] = []  # counts of non-empty windows, in window order
+        self._last_k: int | None = None
+
+    def update(self, ev: np.ndarray) -> None:
+        """Add one time-ordered EVENT_DTYPE chunk (chunks given in stream order)."""
+        n = len(ev)
+        if n == 0:
+            return
+        t = ev["t"]
+        if self.t_first is None:
+            self.t_first = int(t[0])
+        self.t_last = int(t[-1])
+        self.count += n
+        self.n_on += int(np.count_nonzero(ev["p"] > 0))
+        for j, (name, fn) in enumerate((("x", np.min), ("x", np.max), ("y", np.min),
+                                        ("y", np.max))):
+            v = int(fn(ev[name]))
+            cur = self.bounds[j]
+            self.bounds[j] = v if cur is None else (min(cur, v) if j % 2 == 0 else max(cur, v))
+        k = (t - self.t_first) // self.window_us
+        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        keys = k[starts]
+        cnt = np.diff(np.r_[starts, n])
+        if self._last_k is not None and int(keys[0]) == self._last_k:
+            self._counts[-1][-1] += cnt[0]
+            keys, cnt = keys[1:], cnt[1:]
+        if len(cnt):
+            self._counts.append(cnt.astype(np.int64))
+            self._last_k = int(keys[-1])
+
+    def result(self, width: int, height: int) -> dict[str, Any]:
+        """The `eventad info` fields (None where the stream is empty)."""
+        out: dict[str, Any] = {
+            "count": self.count, "t_first_us": self.t_first, "t_last_us": self.t_last,
+            "width": int(width), "height": int(height),
+            "x_min": self.bounds[0], "x_max": self.bounds[1],
+            "y_min": self.bounds[2], "y_max": self.bounds[3],
+            "rate_mean_ev_per_s": None, "rate_p99_ev_per_s": None, "on_fraction": None,
+            "rate_window_us": self.window_us,
+        }
+        if self.count == 0:
+            return out
+        n_windows = (self.t_last - self.t_first) // self.window_us + 1
+        counts = np.concatenate(self._counts)
+        w_s = self.window_us * 1e-6
+        out["rate_mean_ev_per_s"] = self.count / (n_windows * w_s)
+        out["rate_p99_ev_per_s"] = _percentile_with_zeros(counts, n_windows - len(counts), 99) / w_s
+        out["on_fraction"] = self.n_on / self.count
+        return out
