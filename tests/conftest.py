@@ -29,3 +29,40 @@ def random_events(rng: np.random.Generator, n: int, width: int, height: int,
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory):
+    """A tiny-config bundle exported from seeded random init (shared by the session)."""
+    from eventad.export.exporter import export_bundle
+    from eventad.runtime.config import load_config
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny"
+    export_bundle(load_config("tiny"), out, seed=0)
+    return out
+
+
+def synthetic_clip(width: int = 320, height: int = 240, n_frames: int = 6, seed: int = 0):
+    """An in-memory clip: textured moving rectangles as frames, clustered events, three tracks."""
+    from eventad.runtime.sources import ArrayClip
+
+    rng = np.random.default_rng(seed)
+    times = (np.arange(1, n_frames + 1) * 50_000).astype(np.int64)
+    events = random_events(rng, 3000 * n_frames, width, height, duration_us=int(times[-1]))
+    frames = []
+    boxes = {}
+    for i in range(n_frames):
+        img = np.full((height, width, 3), 90, np.uint8)
+        img[: height // 2] = 160
+        ids, bx = [], []
+        for k in range(3):
+            x = int(30 + 80 * k + 6 * i)
+            y = int(110 + 10 * k)
+            img[y:y + 40, x:x + 30] = rng.integers(0, 255, (40, 30, 3), dtype=np.uint8)
+            ids.append(k + 1)
+            bx.append([x, y, 30, 40])
+        frames.append(img)
+        boxes[i] = (np.array(ids), np.array(bx, np.float32))
+    clip = ArrayClip(width, height, events, times, None, boxes)
+    clip.frame = lambda i: frames[i]  # type: ignore[method-assign]
+    return clip

@@ -1,0 +1,111 @@
+"""Bundle: what export writes, checksum verification, atomic writes, CLI errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+
+from eventad.cli import main
+from eventad.runtime.bundle import load_bundle
+from eventad.runtime.errors import ChecksumError, InputError
+
+
+def test_manifest_records_parity_and_files(tiny_bundle):
+    b = load_bundle(tiny_bundle)
+    m = b.manifest
+    assert m["format"] == "eventad-bundle" and m["format_version"] == 1
+    assert set(m["files"]) == {"cnn.onnx", "head.onnx", "graph.npz"}
+    assert set(m["parity"]) == {"cnn", "head", "graph", "lut"}
+    assert m["parity"]["cnn"] <= 1e-4 and m["parity"]["head"] <= 1e-4
+    assert m["parity"]["graph"] <= 1e-4 and m["parity"]["lut"] <= 1e-6
+    assert m["precision"] == {"cnn.onnx": "fp32", "head.onnx": "fp32", "graph.npz": "fp32"}
+    assert b.config.name == "tiny"
+    for name in ("cnn.onnx", "head.onnx"):
+        onnx.checker.check_model(str(tiny_bundle / name))
+    head = onnx.load(str(tiny_bundle / "head.onnx"))
+    ops = {n.op_type for n in head.graph.node}
+    assert "GRU" not in ops and ops & {"MatMul", "Gemm"} and "Sigmoid" in ops
+    dims = [d.dim_param for d in head.graph.input[0].type.tensor_type.shape.dim]
+    assert dims[0]  # dynamic object axis
+    arrays = b.graph_arrays()
+    layers = m["graph"]["layers"]
+    assert [layer["name"] for layer in layers] == ["conv1", "layer2", "layer3", "layer4", "layer5"]
+    r = layers[0]["lut_radius"]
+    assert arrays["conv1.conv_a.lut"].shape == (2 * r + 1, 2 * r + 1, 19, 16)
+    assert arrays["conv1.conv_a.lut"].dtype == np.float32
+
+
+def _copy(bundle, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(bundle, dst)
+    return dst
+
+
+def test_corrupted_file_fails_checksum(tiny_bundle, tmp_path):
+    b = _copy(tiny_bundle, tmp_path)
+    data = bytearray((b / "graph.npz").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (b / "graph.npz").write_bytes(bytes(data))
+    with pytest.raises(ChecksumError, match=r"graph.npz: sha256: checksum mismatch"):
+        load_bundle(b)
+
+
+def test_truncated_and_missing_files(tiny_bundle, tmp_path):
+    b = _copy(tiny_bundle, tmp_path)
+    (b / "head.onnx").write_bytes((b / "head.onnx").read_bytes()[:100])
+    with pytest.raises(ChecksumError, match="head.onnx: size: size differs"):
+        load_bundle(b)
+    (b / "head.onnx").unlink()
+    with pytest.raises(InputError, match="head.onnx: listed in the manifest but missing"):
+        load_bundle(b)
+
+
+def test_manifest_errors(tiny_bundle, tmp_path):
+    b = _copy(tiny_bundle, tmp_path)
+    m = json.loads((b / "manifest.json").read_text())
+    m["format_version"] = 99
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(InputError, match="format_version: unsupported bundle version; expected 1, got 99"):
+        load_bundle(b)
+    (b / "manifest.json").write_text("{")
+    with pytest.raises(InputError, match="manifest.json: not valid JSON"):
+        load_bundle(b)
+    with pytest.raises(InputError, match="no such bundle folder"):
+        load_bundle(tmp_path / "absent")
+
+
+def test_failed_export_leaves_nothing(tmp_path, monkeypatch):
+    from eventad.export import exporter
+    from eventad.runtime.config import load_config
+
+    def broken(*a, **k):
+        raise RuntimeError("baking failed")
+
+    monkeypatch.setattr(exporter, "bake_graph", broken)
+    out = tmp_path / "b"
+    with pytest.raises(RuntimeError):
+        exporter.export_bundle(load_config("tiny"), out, seed=0)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no temp folder left either
+
+
+def test_cli_export_errors(tmp_path, capsys):
+    assert main(["export", "--config", "tiny", "--out", str(tmp_path / "b")]) == 2
+    assert "give either a CHECKPOINT or --random-init" in capsys.readouterr().err
+    assert main(["export", "--config", "nope", "--random-init", "--out", str(tmp_path / "b")]) == 2
+    assert "no such config file" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "missing.pt"), "--config", "tiny", "--out",
+                 str(tmp_path / "b")]) == 2
+    assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
+def test_cli_run_rejects_corrupt_bundle(tiny_bundle, tmp_path, capsys):
+    b = _copy(tiny_bundle, tmp_path)
+    (b / "cnn.onnx").write_bytes(b"junk")
+    assert main(["run", str(b), str(tmp_path / "x.npz")]) == 2
+    assert "cnn.onnx" in capsys.readouterr().err
