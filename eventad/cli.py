@@ -30,6 +30,11 @@ COMMANDS: dict[str, str] = {
     "info": "eventad.commands.info",
     "convert": "eventad.commands.convert",
     "v2e": "eventad.commands.v2e",
+    "quantize": "eventad.commands.quantize",
+    "train": "eventad.commands.train",
+    "eval": "eventad.commands.eval",
+    "report": "eventad.commands.report",
+    "bench": "eventad.commands.bench",
 }
 
 
