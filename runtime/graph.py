@@ -72,19 +72,23 @@ def build_event_graph(
     t_lo = np.maximum(t_rel - params.time_gate_us, 0)
 
     r = params.radius_px
+    # Queries walk the events in (pixel, age) order, so both key sequences below are increasing
+    # and numpy's searchsorted runs much faster than on unsorted queries.
+    xs, ys = x[order], y[order]
+    t_lo_sorted = t_lo[order]
     src_parts: list[np.ndarray] = []
     dst_parts: list[np.ndarray] = []
     for dy in range(-r, r + 1):
-        yy = y + dy
+        yy = ys + dy
         for dx in range(-r, r + 1):
-            xx = x + dx
+            xx = xs + dx
             inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < params.height)
             if not inside.any():
                 continue
-            dst = idx[inside]
-            q = yy[inside] * w + xx[inside]
+            dst = order[inside]
+            q = pix_sorted[inside] + (dy * w + dx)
             hi = np.searchsorted(key_idx, q * n + dst, side="left")  # older than dst
-            lo = np.searchsorted(key_t, q * span + t_lo[inside], side="left")  # inside the gate
+            lo = np.searchsorted(key_t, q * span + t_lo_sorted[inside], side="left")  # in the gate
             lo = np.maximum(lo, hi - per_pixel)
             count = hi - lo
             keep = count > 0
@@ -94,10 +98,10 @@ def build_event_graph(
             dst = dst[keep]
             hi = hi[keep]
             # positions hi-1, hi-2, ..., hi-count for each dst
-            rep_dst = np.repeat(dst, count)
-            step = np.arange(int(count.sum()), dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
+            total = int(count.sum())
+            step = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
             src_parts.append(order[np.repeat(hi, count) - 1 - step])
-            dst_parts.append(rep_dst)
+            dst_parts.append(np.repeat(dst, count))
 
     if src_parts:
         src = np.concatenate(src_parts)
