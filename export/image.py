@@ -103,7 +103,7 @@ class ResNet(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         in_ch = b
-        for i, (n, stride) in enumerate(zip(counts, (1, 2, 2, 2))):
+        for i, (n, stride) in enumerate(zip(counts, (1, 2, 2, 2), strict=True)):
             planes = b * 2**i
             blocks = []
             for j in range(n):
@@ -205,6 +205,6 @@ class ImageBranch(nn.Module):
 
     def forward(self, frame: Tensor) -> tuple[Tensor, ...]:
         feats = self.resnet(frame)
-        fused = [conv(f) for conv, f in zip(self.fusion, feats)]
+        fused = [conv(f) for conv, f in zip(self.fusion, feats, strict=True)]
         det = self.head([feats[3], feats[4]])
         return (*fused, *det)

@@ -17,13 +17,15 @@ shared/reference/deployment.md:
   Gemm/MatMul + Sigmoid/Tanh and quantizable everywhere.
 - ResNet: both paths give the same graph (74 Conv, BN folded) and the same parity (about 1e-5
   on a well-conditioned ResNet-50); no wrong numbers or bias shapes seen.
-Both paths pass; dynamo is preferred because it is the maintained one (legacy is about 2x faster
-to export). Models are written as one file (``external_data=False``).
+Both paths pass; dynamo is preferred because it is the maintained one (legacy exports 3-25x
+faster: 1.1 s vs 3.4 s for ResNet-50). Models are written as one file (``external_data=False``).
 
-Note on parity with random weights: a freshly initialised ResNet-50 (every BN gamma 1) is badly
-conditioned; PyTorch float32 itself then differs from float64 by about 3e-4 at layer4, so no
-float32 runtime can meet 1e-4 on it. Trained networks (small residual-branch gammas) sit near
-1e-5. ``ParityError`` messages report that float32 noise floor to tell the two cases apart.
+Note on parity with random weights: a random ResNet-50 whose BN gammas are all 1 but whose BN
+running statistics were calibrated on data is badly conditioned (every residual branch adds at
+full scale); PyTorch float32 itself then differs from float64 by about 3e-4 at layer4, so no
+float32 runtime meets 1e-4 on it. Fresh init (BN identity) gives about 3e-5; trained-looking
+weights (residual-branch gammas 0.3) about 8e-6. ``ParityError`` messages report the float32
+noise floor (float32 vs float64 torch) to tell an export defect from an ill-conditioned net.
 
 MACs (``count_macs``): one multiply-accumulate per weight use in Conv, ConvTranspose, MatMul
 and Gemm (bias adds, activations and normalisation not counted), from onnx shape inference with
@@ -36,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
+import logging
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -126,13 +129,14 @@ def export_head(head: nn.Module, cfg: ModelConfig, path: str | Path, *,
         return feats, torch.cat([xy, wh], 1)
 
     def states(n: int) -> tuple[Tensor, Tensor]:
-        return (torch.rand(L, n, He, generator=g) * 2 - 1, torch.rand(1, n, Hb, generator=g) * 2 - 1)
+        he = torch.rand(L, n, He, generator=g) * 2 - 1  # GRU states lie in (-1, 1)
+        return he, torch.rand(1, n, Hb, generator=g) * 2 - 1
 
     in_names = ("object_features", "boxes", "h_event", "h_box")
     out_names = ("risk", "logits", "h_event_out", "h_box_out")
     cases = []
     for n in sizes:
-        cases.append(dict(zip(in_names, (*frame_inputs(n), *states(n)))))
+        cases.append(dict(zip(in_names, (*frame_inputs(n), *states(n)), strict=True)))
     seq = [frame_inputs(5) for _ in range(steps)]
     example = (*frame_inputs(EXAMPLE_OBJECTS), *states(EXAMPLE_OBJECTS))
     dynamic = {"object_features": 0, "boxes": 0, "h_event": 1, "h_box": 1,
@@ -144,9 +148,9 @@ def export_head(head: nn.Module, cfg: ModelConfig, path: str | Path, *,
         st_t, st_o = zeros, tuple(z.numpy() for z in zeros)
         worst = 0.0
         for feats, boxes in seq:
-            ref = run_torch(dict(zip(in_names, (feats, boxes, *st_t))))
-            out = run_onnx(dict(zip(in_names, (feats.numpy(), boxes.numpy(), *st_o))))
-            worst = max(worst, *(_max_abs(o, r) for o, r in zip(out, ref)))
+            ref = run_torch(dict(zip(in_names, (feats, boxes, *st_t), strict=True)))
+            out = run_onnx(dict(zip(in_names, (feats.numpy(), boxes.numpy(), *st_o), strict=True)))
+            worst = max(worst, *(_max_abs(o, r) for o, r in zip(out, ref, strict=True)))
             st_t, st_o = tuple(ref[2:]), tuple(out[2:])
         return worst
 
@@ -260,16 +264,25 @@ def _torch_export(module: nn.Module, example: tuple[Tensor, ...], path: Path,
     if use_dynamo:
         if dynamic:
             n = torch.export.Dim("N", min=1)
-            kwargs["dynamic_shapes"] = {k: {ax: n} for k, ax in dynamic.items()
-                                        if k in input_names}
+            # positional, so the forward's parameter names need not equal the input names
+            kwargs["dynamic_shapes"] = tuple(
+                {dynamic[k]: n} if k in dynamic else None for k in input_names)
         kwargs.update(external_data=False, verbose=False)
     elif dynamic:
         kwargs["dynamic_axes"] = {k: {ax: "N"} for k, ax in dynamic.items()}
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")  # legacy deprecation notice; dynamo's FutureWarnings
-        torch.onnx.export(module, example, str(path), input_names=list(input_names),
-                          output_names=list(output_names), opset_version=opset,
-                          dynamo=use_dynamo, **kwargs)
+    # Quiet: the legacy deprecation notice, dynamo's progress lines and its "torchvision is not
+    # installed" notices (we use no torchvision ops).
+    quiet = logging.getLogger("torch.onnx")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            torch.onnx.export(module, example, str(path), input_names=list(input_names),
+                              output_names=list(output_names), opset_version=opset,
+                              dynamo=use_dynamo, **kwargs)
+    finally:
+        quiet.setLevel(level)
 
 
 def _fp64_floor(module: nn.Module, cases: list[dict[str, Tensor]],
@@ -278,9 +291,10 @@ def _fp64_floor(module: nn.Module, cases: list[dict[str, Tensor]],
     m64 = copy.deepcopy(module).double().eval()
     worst = 0.0
     with torch.no_grad():
-        for case, ref in zip(cases, refs):
+        for case, ref in zip(cases, refs, strict=True):
             out = m64(*(v.double() for v in case.values()))
-            worst = max(worst, *(float((r.double() - o).abs().max()) for r, o in zip(ref, out)))
+            diffs = [float((r.double() - o).abs().max()) for r, o in zip(ref, out, strict=True)]
+            worst = max(worst, *diffs)
     return worst
 
 
@@ -331,9 +345,9 @@ def _export_checked(
                         return sess.run(list(output_names), feed)
 
                     errors = dict.fromkeys(output_names, 0.0)
-                    for case, ref in zip(cases, refs):
+                    for case, ref in zip(cases, refs, strict=True):
                         out = run_onnx({k: v.numpy() for k, v in case.items()})
-                        for o_name, o, r in zip(output_names, out, ref):
+                        for o_name, o, r in zip(output_names, out, ref, strict=True):
                             errors[o_name] = max(errors[o_name], _max_abs(o, r))
                     worst = max(errors.values())
                     seq_err = None

@@ -21,6 +21,7 @@ from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
+
 from eventad.runtime.errors import InputError
 
 US_PER_S = 1_000_000
@@ -54,8 +55,14 @@ def _as_labels(labels: object, source: str, name: str = "labels") -> np.ndarray:
                          got=f"shape {arr.shape}")
     if arr.size and arr.dtype.kind not in "biuf":
         raise InputError(source, "", field=name, expected="0/1 or bool labels", got=arr.dtype)
+    if arr.dtype.kind == "f":
+        bad = np.flatnonzero(~np.isin(arr, (0.0, 1.0)))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(source, f"label {i}", field=name, expected="0 or 1",
+                             got=arr[i].item())
     out = arr.astype(np.int64)
-    bad = np.flatnonzero((out != arr) | ((out != 0) & (out != 1)))
+    bad = np.flatnonzero((out != 0) & (out != 1))
     if bad.size:
         i = int(bad[0])
         raise InputError(source, f"label {i}", field=name, expected="0 or 1", got=arr[i].item())

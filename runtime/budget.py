@@ -1,0 +1,672 @@
+"""First budget model: will this bundle, at this event rate, keep up on this chip?
+
+Counting convention (docs/budget.md): work is counted in MACs (one multiply-add = 1 MAC);
+FLOPs = 2 x MACs; a chip's "TOPS"/"TFLOPS" are 1e12 ops/s with ops = FLOP-equivalents, so
+required TOPS = 2 x MACs/s / 1e12 whatever the precision.
+
+Work per event (graph branch), per layer l with nodes-per-event ratio r_l and mean degree d_l
+(in-edges per node), for each spline conv of the layer with input width c, per node:
+    mode "lut":     d_l * c * C_out          one LUT row (c x C_out) times x_src per message
+    mode "kernel":  K^2 * c * C_out          z = x @ all K^2 folded kernels (runtime/gnn.py)
+                  + d_l * 4 * C_out          4 non-zero basis products per edge combine z rows
+  + c * C_out                                root weight
+plus C_in * C_out for the skip linear; conv_a takes c = C_in, conv_b c = C_out. Bias, batch norm,
+ReLU, pooling, position/image-feature concatenation and bilinear sampling count 0 MACs.
+MACs per event = sum_l r_l * MACs per node of layer l (times fps * window_us / 1e6 when d, r
+were measured on batch windows, see ``measure_event_graph``).
+Work per frame: cnn MACs per frame + head MACs per object x objects, at ``fps`` frames/s.
+
+Compute check: required peak-equivalent TOPS = 2 (R * graph MACs / e_gather + fps * frame MACs /
+e_dense) / 1e12 against the selected peak; e_* are the profile's sustained-efficiency assumptions.
+Bandwidth check: DRAM bytes per event (neighbour feature gathers or, in kernel mode, z writes
+and z-row gathers; own feature, output write, edge indices; LUT rows either cached on chip and
+read once per frame, or read per message) x R
+against e_bandwidth x peak GB/s. A load fits when both utilisations are <= ``max_utilisation``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from eventad.runtime.errors import InputError
+from eventad.runtime.profiles import ComputeFigure, Profile, load_profile
+from eventad.runtime.stream_stats import RateStats
+
+FLOPS_PER_MAC = 2
+INDEX_BYTES_PER_EDGE = 4  # one int32 source index per edge
+ELEMENT_BYTES = {"fp32": 4, "fp16": 2, "int8": 1}
+PRECISIONS = tuple(ELEMENT_BYTES)
+ENGINES = ("auto", "gpu", "total", "dla")
+LOAD_LEVELS = ("normal", "p99", "peak")
+LUT_TRAFFIC = ("cached", "per-message")
+VERDICTS = ("fits", "fits normal only", "does not fit", "unknown")
+LAYER_NAMES = ("conv1", "layer2", "layer3", "layer4", "layer5")
+DEFAULT_NODES_PER_EVENT = 1.0
+#: used when a profile has no [assumptions] entry; assumptions, not measurements
+DEFAULT_EFFICIENCY = {"gather_efficiency": 0.10, "dense_efficiency": 0.50,
+                      "bandwidth_efficiency": 0.70}
+
+#: the paper's own analysis (shared/reference/model.md, chips.md)
+PAPER_MFLOPS_PER_EVENT = 8.732
+PAPER_NORMAL_EV_PER_S = 560_000.0
+PAPER_PEAK_EV_PER_S = 10_000_000.0
+PAPER_POWER_W = 42.0
+PAPER_CHIP = "paper-orin"
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class LayerSpec:
+    """One graph layer of the bundle manifest; widths after fusion and position concat."""
+
+    name: str
+    c_in: int
+    c_out: int
+    convs: tuple[str, ...]  # ("conv_a",) or ("conv_a", "conv_b")
+    skip: bool
+    mode: str  # "lut" | "kernel"
+    lut_radius: int  # LUT covers offsets [-r, r]^2
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What the budget reads from a bundle manifest."""
+
+    config_name: str
+    layers: tuple[LayerSpec, ...]
+    max_neighbors: int
+    spline_degree: int
+    kernel_size: int
+    cnn_macs_per_frame: int
+    head_macs_per_object: int
+    precision: tuple[tuple[str, str], ...]  # (bundle file, "fp32" | "int8")
+
+
+@dataclass(frozen=True)
+class GraphMeasurement:
+    """Degree and node ratio per layer measured on a real graph (5 values each).
+
+    ``window_us`` set: measured on batch windows of that length (the batch runtime), so every
+    event is processed fps * window_us / 1e6 times on average and the work is scaled by that.
+    """
+
+    degree: tuple[float, ...]  # mean in-edges per node (the event graph includes self edges)
+    nodes_per_event: tuple[float, ...]  # nodes of layer l / input events
+    source: str
+    window_us: int | None = None
+
+
+@dataclass(frozen=True)
+class StreamLoad:
+    """Event rates (events/s) at normal load (mean), p99 window and peak window."""
+
+    normal_ev_per_s: float
+    p99_ev_per_s: float
+    peak_ev_per_s: float
+    source: str
+
+    @classmethod
+    def from_stats(cls, stats: RateStats, source: str) -> StreamLoad:
+        return cls(stats.mean_ev_per_s, stats.p99_ev_per_s, stats.peak_ev_per_s,
+                   f"{source}: mean rate; p99/peak of {stats.window_us} us windows")
+
+    @classmethod
+    def fixed(cls, rate: float, peak_rate: float | None = None) -> StreamLoad:
+        """A fixed rate; ``peak_rate`` (default: the same) is used for both p99 and peak."""
+        peak = rate if peak_rate is None else peak_rate
+        for flag, v in (("--rate", rate), ("--peak-rate", peak)):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
+                raise InputError(flag, "", expected="events per second > 0", got=v)
+        if peak < rate:
+            raise InputError("--peak-rate", "", expected=f">= --rate ({rate:g})", got=peak)
+        src = "fixed rate" if peak_rate is None else "fixed normal and peak rates"
+        return cls(float(rate), float(peak), float(peak), src)
+
+    @classmethod
+    def paper(cls) -> StreamLoad:
+        return cls(PAPER_NORMAL_EV_PER_S, PAPER_PEAK_EV_PER_S, PAPER_PEAK_EV_PER_S,
+                   "the paper's loads: ~560k ev/s normal (ROL), up to 10M ev/s peak")
+
+    def rate(self, level: str) -> float:
+        return {"normal": self.normal_ev_per_s, "p99": self.p99_ev_per_s,
+                "peak": self.peak_ev_per_s}[level]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class BudgetOptions:
+    """Knobs of the budget; every default is stated in docs/budget.md."""
+
+    precision: str = "int8"  # compared against the chip's dense figure at this precision
+    engine: str = "auto"  # auto: the GPU figure when the profile has one, else the total
+    fps: float = 20.0
+    objects: int = 10  # tracked objects per frame (anomaly head runs once per object)
+    degree: float | None = None  # overrides measured/assumed degree for every layer
+    nodes_per_event: tuple[float, ...] | None = None  # overrides per layer (5 values)
+    verdict_load: str = "p99"  # the load a "fits" verdict must survive: "p99" | "peak"
+    max_utilisation: float = 1.0
+    lut_traffic: str = "cached"  # "cached": LUT rows stay on chip | "per-message"
+    power_modes: bool = True  # also evaluate power modes that publish their own figures
+
+    def check(self) -> BudgetOptions:
+        def bad(flag: str, expected: str, got: object) -> InputError:
+            return InputError(flag, "", expected=expected, got=got)
+
+        if self.precision not in PRECISIONS:
+            raise bad("--precision", " | ".join(PRECISIONS), self.precision)
+        if self.engine not in ENGINES:
+            raise bad("--engine", " | ".join(ENGINES), self.engine)
+        if not self.fps > 0:
+            raise bad("--fps", "> 0", self.fps)
+        if self.objects < 0:
+            raise bad("--objects", ">= 0", self.objects)
+        if self.degree is not None and not self.degree > 0:
+            raise bad("--degree", "> 0", self.degree)
+        if self.nodes_per_event is not None and (
+            len(self.nodes_per_event) != len(LAYER_NAMES)
+            or any(not r >= 0 for r in self.nodes_per_event)
+        ):
+            raise bad("nodes_per_event", f"{len(LAYER_NAMES)} ratios >= 0", self.nodes_per_event)
+        if self.verdict_load not in ("p99", "peak"):
+            raise bad("verdict_load", "'p99' | 'peak'", self.verdict_load)
+        if not self.max_utilisation > 0:
+            raise bad("--max-utilisation", "> 0", self.max_utilisation)
+        if self.lut_traffic not in LUT_TRAFFIC:
+            raise bad("--lut-traffic", " | ".join(LUT_TRAFFIC), self.lut_traffic)
+        return self
+
+
+def _check_type(value: Any, key: str, source: str, kind: type | tuple[type, ...]) -> Any:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        names = {int: "an integer", str: "a string", dict: "an object", list: "a list",
+                 bool: "true/false"}
+        raise InputError(source, "", field=key, expected=" or ".join(names[k] for k in kinds),
+                         got=repr(value))
+    return value
+
+
+def _get(d: Any, keys: str, source: str, kind: type | tuple[type, ...]) -> Any:
+    """``d[k1][k2]...`` for dotted ``keys``, type-checked; errors name the dotted key."""
+    cur = d
+    for k in keys.split("."):
+        if not isinstance(cur, dict) or k not in cur:
+            raise InputError(source, "missing key", field=keys)
+        cur = cur[k]
+    return _check_type(cur, keys, source, kind)
+
+
+def _layer(item: Any, i: int, source: str) -> LayerSpec:
+    key = f"graph.layers[{i}]"
+    if not isinstance(item, dict):
+        raise InputError(source, "", field=key, expected="an object", got=type(item).__name__)
+
+    def get(k: str, kind: type | tuple[type, ...]) -> Any:
+        if k not in item:
+            raise InputError(source, "missing key", field=f"{key}.{k}")
+        return _check_type(item[k], f"{key}.{k}", source, kind)
+
+    name = get("name", str)
+    if name != LAYER_NAMES[i]:
+        raise InputError(source, "", field=f"{key}.name", expected=repr(LAYER_NAMES[i]),
+                         got=repr(name))
+    widths = {}
+    for k in ("c_in", "c_out", "lut_radius"):
+        v = get(k, int)
+        if v < (0 if k == "lut_radius" else 1):
+            raise InputError(source, "", field=f"{key}.{k}", expected=">= 1" if k != "lut_radius"
+                             else ">= 0", got=v)
+        widths[k] = v
+    convs = get("convs", list)
+    if convs not in (["conv_a"], ["conv_a", "conv_b"]):
+        raise InputError(source, "", field=f"{key}.convs",
+                         expected="['conv_a'] or ['conv_a', 'conv_b']", got=convs)
+    mode = get("mode", str)
+    if mode not in ("lut", "kernel"):
+        raise InputError(source, "", field=f"{key}.mode", expected="'lut' | 'kernel'",
+                         got=repr(mode))
+    return LayerSpec(name=name, c_in=widths["c_in"], c_out=widths["c_out"], convs=tuple(convs),
+                     skip=get("skip", bool), mode=mode, lut_radius=widths["lut_radius"])
+
+
+def model_spec_from_manifest(manifest: dict[str, Any], source: str = "manifest.json") -> ModelSpec:
+    """Read and check the manifest fields the budget uses (see docs/budget.md)."""
+    if not isinstance(manifest, dict):
+        raise InputError(source, "", expected="a JSON object", got=type(manifest).__name__)
+    layers = _get(manifest, "graph.layers", source, list)
+    if len(layers) != len(LAYER_NAMES):
+        raise InputError(source, "", field="graph.layers", expected=f"{len(LAYER_NAMES)} layers",
+                         got=len(layers))
+    specs = tuple(_layer(item, i, source) for i, item in enumerate(layers))
+    precision = _get(manifest, "precision", source, dict)
+    for k, v in precision.items():
+        if v not in ("fp32", "fp16", "int8"):
+            raise InputError(source, "", field=f"precision.{k}",
+                             expected="'fp32' | 'fp16' | 'int8'", got=repr(v))
+    counts = {}
+    for k in ("macs.cnn_per_frame", "macs.head_per_object", "graph.max_neighbors",
+              "config.graph.degree", "config.graph.kernel_size"):
+        v = _get(manifest, k, source, int)
+        if v < 0 or (v == 0 and not k.startswith("macs")):
+            raise InputError(source, "", field=k, expected=">= 0" if k.startswith("macs") else
+                             ">= 1", got=v)
+        counts[k] = v
+    return ModelSpec(
+        config_name=str(manifest["config"].get("name", "?")), layers=specs,
+        max_neighbors=counts["graph.max_neighbors"], spline_degree=counts["config.graph.degree"],
+        kernel_size=counts["config.graph.kernel_size"],
+        cnn_macs_per_frame=counts["macs.cnn_per_frame"],
+        head_macs_per_object=counts["macs.head_per_object"],
+        precision=tuple(sorted(precision.items())),
+    )
+
+
+def measure_graph(
+    n_events: int, nodes_per_layer: list[int], edges_per_layer: list[int], source: str = "graph",
+    window_us: int | None = None,
+) -> GraphMeasurement:
+    """Degree = edges / nodes and node ratio = nodes / events per layer, from graph counts."""
+    if n_events <= 0:
+        raise InputError(source, "", field="n_events", expected="> 0", got=n_events)
+    if len(nodes_per_layer) != len(LAYER_NAMES) or len(edges_per_layer) != len(LAYER_NAMES):
+        raise InputError(source, "", field="layers", expected=f"{len(LAYER_NAMES)} layers",
+                         got=f"{len(nodes_per_layer)} node / {len(edges_per_layer)} edge counts")
+    degree = tuple(e / n if n else 0.0 for n, e in zip(nodes_per_layer, edges_per_layer,
+                                                       strict=True))
+    ratio = tuple(n / n_events for n in nodes_per_layer)
+    return GraphMeasurement(degree=degree, nodes_per_event=ratio, source=source,
+                            window_us=window_us)
+
+
+def measure_event_graph(
+    events: np.ndarray, manifest: dict[str, Any], *, max_windows: int = 16,
+    source: str = "events",
+) -> GraphMeasurement:
+    """Build the runtime's graphs (event graph + pooled graphs, runtime/gnn.build_structure) on
+    up to ``max_windows`` evenly spaced batch windows [t0 + k w, t0 + (k+1) w) of ``events``
+    (EVENT_DTYPE, sorted) and count nodes and edges per layer, summed over the windows.
+    w = manifest graph.window_us; graph parameters from manifest["config"]."""
+    from eventad.runtime.config import config_from_dict
+    from eventad.runtime.gnn import build_structure
+    from eventad.runtime.graph import GraphParams
+
+    cfg = config_from_dict(_get(manifest, "config", source, dict), f"{source}: config")
+    params = GraphParams.from_config(cfg)
+    w = _get(manifest, "graph.window_us", source, int)
+    layers = _get(manifest, "graph.layers", source, list)
+    grids = [None if not isinstance(lay, dict) or lay.get("pool") is None
+             else tuple(lay["pool"]["grid"]) for lay in layers]
+    t = events["t"]
+    if t.size == 0:
+        raise InputError(source, "no events: cannot measure a graph", field="t")
+    k_all = np.unique((t - t[0]) // w)
+    k_all = k_all[k_all < (t[-1] - t[0]) // w] if k_all.size > 1 else k_all  # complete windows
+    pick = k_all[np.unique(np.linspace(0, k_all.size - 1, min(max_windows, k_all.size))
+                           .round().astype(int))]
+    n_events, nodes, edges = 0, np.zeros(len(layers)), np.zeros(len(layers))
+    for k in pick:
+        lo, hi = np.searchsorted(t, [t[0] + k * w, t[0] + (k + 1) * w], side="left")
+        stages = build_structure(events[lo:hi], params, grids)
+        n_events += hi - lo
+        for i, st in enumerate(stages):
+            nodes[i] += st.pos.shape[0]
+            edges[i] += st.src.shape[0]
+    return measure_graph(int(n_events), nodes.tolist(), edges.tolist(),
+                         source=f"{source}: {pick.size} windows of {w} us", window_us=w)
+
+
+# --------------------------------------------------------------------------- work model
+
+
+@dataclass(frozen=True)
+class LayerWork:
+    """Per-layer cost. MACs and bytes per event already include the node ratio."""
+
+    name: str
+    degree: float
+    nodes_per_event: float
+    macs_per_node: float
+    macs_per_event: float
+    act_bytes_per_event: float  # feature gathers + own feature + output + edge indices
+    weight_bytes: int  # LUT/kernel + root + skip weights of the layer (read once per frame)
+    weight_bytes_per_event_no_reuse: float  # LUT row + root + skip read for every use
+
+
+@dataclass(frozen=True)
+class Work:
+    layers: tuple[LayerWork, ...]
+    cnn_macs_per_frame: int
+    head_macs_per_object: int
+    objects: int
+    fps: float
+    element_bytes: int
+    degree_source: str
+    nodes_source: str
+    passes_per_event: float = 1.0  # batch runtime: fps * window_us / 1e6 (measured windows)
+
+    @property
+    def graph_macs_per_event(self) -> float:
+        return self.passes_per_event * sum(lw.macs_per_event for lw in self.layers)
+
+    @property
+    def frame_macs(self) -> int:
+        return self.cnn_macs_per_frame + self.head_macs_per_object * self.objects
+
+    def bytes_per_s(self, rate: float, lut_traffic: str) -> float:
+        act = self.passes_per_event * sum(lw.act_bytes_per_event for lw in self.layers)
+        if lut_traffic == "per-message":
+            no_reuse = sum(lw.weight_bytes_per_event_no_reuse for lw in self.layers)
+            return rate * (act + self.passes_per_event * no_reuse)
+        return rate * act + self.fps * sum(lw.weight_bytes for lw in self.layers)
+
+    def to_dict(self) -> dict[str, Any]:
+        gm = self.graph_macs_per_event
+        return {
+            "counting": "MACs; FLOPs = 2 x MACs; TOPS = 1e12 ops/s (ops = FLOP-equivalents)",
+            "graph_macs_per_event": gm,
+            "graph_mflops_per_event": FLOPS_PER_MAC * gm / 1e6,
+            "cnn_macs_per_frame": self.cnn_macs_per_frame,
+            "head_macs_per_object": self.head_macs_per_object,
+            "objects": self.objects,
+            "fps": self.fps,
+            "frame_macs": self.frame_macs,
+            "frame_gflops_per_s": FLOPS_PER_MAC * self.frame_macs * self.fps / 1e9,
+            "element_bytes": self.element_bytes,
+            "act_bytes_per_event": sum(lw.act_bytes_per_event for lw in self.layers),
+            "weight_bytes": sum(lw.weight_bytes for lw in self.layers),
+            "weight_bytes_per_event_no_reuse": sum(lw.weight_bytes_per_event_no_reuse
+                                                   for lw in self.layers),
+            "degree_source": self.degree_source,
+            "nodes_source": self.nodes_source,
+            "passes_per_event": self.passes_per_event,
+            "layers": [asdict(lw) for lw in self.layers],
+        }
+
+
+def _conv_cost(c: int, c_out: int, d: float, layer: LayerSpec, model: ModelSpec, b: int
+               ) -> tuple[float, float, float, float]:
+    """(MACs, activation bytes, resident weight bytes, no-reuse weight bytes) of one spline conv
+    per node, as runtime/gnn.spline_conv computes it (see the module doc)."""
+    mat = c * c_out
+    index = d * INDEX_BYTES_PER_EDGE
+    if layer.mode == "lut":
+        n_off = (2 * layer.lut_radius + 1) ** 2  # one c x C_out matrix per integer offset
+        macs = d * mat + mat  # a matrix-vector product per message, + root
+        act = (d * c + c + c_out) * b + index  # neighbour gathers, own feature, output
+        return macs, act, (n_off + 1) * mat * b, (d + 1) * mat * b
+    kk = model.kernel_size**2
+    nb = (model.spline_degree + 1) ** 2  # non-zero basis products per edge (4)
+    macs = kk * mat + d * nb * c_out + mat  # z = x @ all K^2 kernels, basis combine, root
+    act = (c + kk * c_out + d * nb * c_out + c_out) * b + index  # own, z write, z gathers, out
+    return macs, act, (kk + 1) * mat * b, (kk + 1) * mat * b
+
+
+def _layer_work(layer: LayerSpec, model: ModelSpec, d: float, r: float, b: int) -> LayerWork:
+    macs = act = weights = no_reuse = 0.0
+    for i, _ in enumerate(layer.convs):
+        c = layer.c_in if i == 0 else layer.c_out
+        m, a, w, nr = _conv_cost(c, layer.c_out, d, layer, model, b)
+        macs, act, weights, no_reuse = macs + m, act + a, weights + w, no_reuse + nr
+    if layer.skip:
+        mat = layer.c_in * layer.c_out
+        macs += mat
+        act += layer.c_in * b
+        weights += mat * b
+        no_reuse += mat * b
+    return LayerWork(
+        name=layer.name, degree=d, nodes_per_event=r, macs_per_node=macs, macs_per_event=r * macs,
+        act_bytes_per_event=r * act, weight_bytes=int(weights),
+        weight_bytes_per_event_no_reuse=r * no_reuse,
+    )
+
+
+def estimate_work(
+    model: ModelSpec, options: BudgetOptions, graph: GraphMeasurement | None = None
+) -> Work:
+    """MACs and bytes per event and per frame (see module doc for the formulas)."""
+    n = len(model.layers)
+    if options.degree is not None:
+        degrees, dsrc = (options.degree,) * n, "given (--degree)"
+    elif graph is not None:
+        degrees, dsrc = graph.degree, f"measured ({graph.source})"
+    else:
+        degrees = (float(model.max_neighbors),) * n
+        dsrc = "assumed: max_neighbors for every layer"
+    if options.nodes_per_event is not None:
+        ratios, rsrc = options.nodes_per_event, "given"
+    elif graph is not None:
+        ratios, rsrc = graph.nodes_per_event, f"measured ({graph.source})"
+    else:
+        ratios = (DEFAULT_NODES_PER_EVENT,) * n
+        rsrc = "assumed: one updated node per event per layer"
+    b = ELEMENT_BYTES[options.precision]
+    layers = tuple(_layer_work(lay, model, float(d), float(r), b)
+                   for lay, d, r in zip(model.layers, degrees, ratios, strict=True))
+    passes = 1.0
+    if graph is not None and graph.window_us is not None and options.nodes_per_event is None:
+        passes = options.fps * graph.window_us / 1e6
+    return Work(layers=layers, cnn_macs_per_frame=model.cnn_macs_per_frame,
+                head_macs_per_object=model.head_macs_per_object, objects=options.objects,
+                fps=options.fps, element_bytes=b, degree_source=dsrc, nodes_source=rsrc,
+                passes_per_event=passes)
+
+
+# --------------------------------------------------------------------------- chips
+
+
+@dataclass(frozen=True)
+class Selection:
+    figure: ComputeFigure
+    note: str | None  # set when the figure is not the exact dense figure asked for
+
+
+def select_compute(
+    profile: Profile, precision: str, engine: str = "auto", mode: str | None = None
+) -> Selection | None:
+    """The chip figure a budget compares against (rules in docs/budget.md), or None."""
+    engines = ("gpu", "total") if engine == "auto" else (engine,)
+    for e in engines:
+        c = profile.find_compute(e, precision, "dense", mode)
+        if c is not None:
+            return Selection(c, None)
+    for e in engines:
+        c = profile.find_compute(e, precision, "unspecified", mode)
+        if c is not None:
+            return Selection(c, f"the source does not say whether {c.label()} is dense or "
+                                "sparse; used as dense")
+    if profile.kind == "paper-table" and mode is None:
+        h = profile.headline
+        return Selection(h, f"the paper's table gives one figure ({h.label()}); used as is for "
+                            f"{precision}, as the paper does")
+    return None
+
+
+def _efficiency(profile: Profile) -> tuple[dict[str, float], list[str]]:
+    values, notes = {}, []
+    for name, default in DEFAULT_EFFICIENCY.items():
+        a = profile.assumption(name)
+        if a is None:
+            values[name] = default
+            notes.append(f"{name} {default:g}: budget default (assumption)")
+        else:
+            values[name] = a.value
+            tag = "assumption" if a.assumption else f"measured: {a.source}"
+            notes.append(f"{name} {a.value:g}: profile ({tag})")
+    return values, notes
+
+
+def _levels(fn) -> dict[str, float]:
+    return {lvl: fn(lvl) for lvl in LOAD_LEVELS}
+
+
+def verdict(u_normal: float, u_verdict: float, limit: float) -> str:
+    """'fits' if the verdict load fits, 'fits normal only' if only the mean load fits."""
+    if u_verdict <= limit:
+        return "fits"
+    if u_normal <= limit:
+        return "fits normal only"
+    return "does not fit"
+
+
+def evaluate_chip(
+    profile: Profile, work: Work, load: StreamLoad, options: BudgetOptions,
+    model: ModelSpec | None = None,
+) -> list[dict[str, Any]]:
+    """One row for the profile's own figures, plus one per power mode with published figures."""
+    modes: list[str | None] = [None]
+    if options.power_modes:
+        modes += [m.name for m in profile.power_modes if m.compute]
+    return [_row(profile, m, work, load, options, model) for m in modes]
+
+
+def _row(profile: Profile, mode: str | None, work: Work, load: StreamLoad,
+         options: BudgetOptions, model: ModelSpec | None) -> dict[str, Any]:
+    eff, eff_notes = _efficiency(profile)
+    notes: list[str] = []
+    if profile.status != "released":
+        notes.append(f"status: {profile.status} (not a chip one can buy)")
+    graph_ops = _levels(lambda lvl: FLOPS_PER_MAC * work.graph_macs_per_event * load.rate(lvl))
+    frame_ops = FLOPS_PER_MAC * work.frame_macs * work.fps
+    required = {k: (v + frame_ops) / 1e12 for k, v in graph_ops.items()}
+    required_peak = {k: (v / eff["gather_efficiency"] + frame_ops / eff["dense_efficiency"]) / 1e12
+                     for k, v in graph_ops.items()}
+    sel = select_compute(profile, options.precision, options.engine, mode)
+    pm = profile.mode(mode) if mode is not None else None
+    row: dict[str, Any] = {
+        "name": profile.name, "display_name": profile.display_name, "kind": profile.kind,
+        "status": profile.status, "power_mode": mode, "watts": None if pm is None else pm.watts,
+        "precision": options.precision, "required_tops": required,
+        "required_peak_tops": required_peak,
+        "efficiency": {k.removesuffix("_efficiency"): v for k, v in eff.items()},
+    }
+    if sel is None:
+        notes.append(f"no {options.precision} figure for engine '{options.engine}' in the "
+                     f"profile{'' if mode is None else f' (mode {mode})'}: not judged")
+        row.update(engine=None, available_tops=None, available_figure=None, utilisation=None,
+                   bandwidth=_bandwidth(profile, pm, work, load, options, eff, notes),
+                   binding_utilisation=None, bound=None, verdict="unknown",
+                   assumptions=notes + eff_notes + _work_notes(work, load, options, model))
+        return row
+    fig = sel.figure
+    avail = fig.value
+    notes.append(f"available: {fig.label()} ({fig.figure.basis}"
+                 + (f"; {fig.figure.derivation}" if fig.figure.derivation else "")
+                 + ("; rests on an interpretation (assumption = true)" if fig.figure.assumption
+                    else "") + ")")
+    if sel.note:
+        notes.append(sel.note)
+    util = {k: v / avail for k, v in required_peak.items()}
+    bw = _bandwidth(profile, pm, work, load, options, eff, notes)
+    binding = {k: max(util[k], bw["utilisation"][k]) if bw else util[k] for k in LOAD_LEVELS}
+    lvl = options.verdict_load
+    bound = "bandwidth" if bw and bw["utilisation"][lvl] > util[lvl] else "compute"
+    row.update(
+        engine=fig.engine, available_tops=avail,
+        available_figure={"engine": fig.engine, "precision": fig.precision,
+                          "sparsity": fig.sparsity, "value": fig.value, "unit": fig.figure.unit,
+                          "basis": fig.figure.basis, "derivation": fig.figure.derivation,
+                          "assumption": fig.figure.assumption, "source": fig.figure.source},
+        utilisation=util, bandwidth=bw, binding_utilisation=binding, bound=bound,
+        verdict=verdict(binding["normal"], binding[lvl], options.max_utilisation),
+        assumptions=notes + eff_notes + _work_notes(work, load, options, model),
+    )
+    return row
+
+
+def _bandwidth(profile: Profile, pm, work: Work, load: StreamLoad, options: BudgetOptions,
+               eff: dict[str, float], notes: list[str]) -> dict[str, Any] | None:
+    fig = pm.memory.bandwidth if pm is not None and pm.memory.bandwidth else None
+    if fig is None:
+        fig = profile.memory.bandwidth
+        if fig is not None and pm is not None:
+            notes.append("bandwidth: the module figure (no per-mode figure published)")
+    if fig is None:
+        notes.append("no memory bandwidth figure: bandwidth not checked")
+        return None
+    usable = fig.value * eff["bandwidth_efficiency"]
+    req = _levels(lambda lvl: work.bytes_per_s(load.rate(lvl), options.lut_traffic) / 1e9)
+    other = "per-message" if options.lut_traffic == "cached" else "cached"
+    req_other = _levels(lambda lvl: work.bytes_per_s(load.rate(lvl), other) / 1e9)
+    if options.lut_traffic == "cached":
+        notes.append("LUT/kernel weights stay in on-chip cache (read from DRAM once per frame); "
+                     f"read per message instead, {options.verdict_load} load would need "
+                     f"{req_other[options.verdict_load]:.4g} GB/s")
+    return {
+        "available_gbps": fig.value, "usable_gbps": usable, "lut_traffic": options.lut_traffic,
+        "required_gbps": req, "utilisation": {k: v / usable for k, v in req.items()},
+        f"required_gbps_{other.replace('-', '_')}": req_other,
+    }
+
+
+def _work_notes(work: Work, load: StreamLoad, options: BudgetOptions,
+                model: ModelSpec | None) -> list[str]:
+    notes = [
+        f"degree: {work.degree_source} ({', '.join(f'{lw.degree:.4g}' for lw in work.layers)})",
+        f"nodes per event: {work.nodes_source} "
+        f"({', '.join(f'{lw.nodes_per_event:.4g}' for lw in work.layers)})"
+        + ("" if work.passes_per_event == 1.0 else
+           f"; batch windows: each event processed {work.passes_per_event:g} times"),
+        f"load: {load.source}; verdict on the {options.verdict_load} load, "
+        f"limit {options.max_utilisation:g} of the usable peak",
+        "BN, ReLU, pooling, bias, concatenation and bilinear sampling counted as 0 MACs; "
+        "CNN/head DRAM traffic not counted",
+    ]
+    if model is not None:
+        differ = [f"{k} is {v}" for k, v in model.precision if v != options.precision]
+        if differ:
+            notes.append(f"bundle precision differs from the assumed {options.precision} "
+                         f"execution: {', '.join(differ)}")
+    return notes
+
+
+# --------------------------------------------------------------------------- report
+
+
+def paper_reference(profile: Profile | None = None) -> dict[str, Any]:
+    """The paper's analysis: 8.732 MFLOPs/event x 10M events/s = 87.32 TFLOPs vs Orin 254 TOPS."""
+    orin = profile if profile is not None else load_profile(PAPER_CHIP)
+    avail = orin.headline.value
+    flops = PAPER_MFLOPS_PER_EVENT * 1e6
+    need = {"normal": flops * PAPER_NORMAL_EV_PER_S / 1e12,
+            "peak": flops * PAPER_PEAK_EV_PER_S / 1e12}
+    return {
+        "source": "EventAD paper (ICML 2025), via shared/reference/model.md and chips.md",
+        "mflops_per_event": PAPER_MFLOPS_PER_EVENT,
+        "normal_ev_per_s": PAPER_NORMAL_EV_PER_S, "peak_ev_per_s": PAPER_PEAK_EV_PER_S,
+        "required_tflops": need, "chip": orin.name, "available_tops": avail,
+        "utilisation": {k: v / avail for k, v in need.items()}, "power_w": PAPER_POWER_W,
+        "note": "the paper divides FLOPs/s by the headline TOPS at full efficiency; that headline "
+                "is an INT8 vendor peak (for Orin usually sparse), while its MFLOPs/event "
+                "count a float model processed asynchronously",
+    }
+
+
+def budget_report(
+    manifest: dict[str, Any], load: StreamLoad, profiles: list[Profile],
+    options: BudgetOptions = BudgetOptions(), graph: GraphMeasurement | None = None,
+    source: str = "manifest.json", stream: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The whole budget as a JSON-able dict: stream, work, one row per chip/mode, paper figures."""
+    options = options.check()
+    model = model_spec_from_manifest(manifest, source)
+    work = estimate_work(model, options, graph)
+    chips = [row for p in profiles for row in evaluate_chip(p, work, load, options, model)]
+    work_d = work.to_dict()
+    work_d["config"] = model.config_name
+    work_d["vs_paper_mflops_per_event"] = work_d["graph_mflops_per_event"] / PAPER_MFLOPS_PER_EVENT
+    opts = asdict(options)
+    return {
+        "stream": {"load": load.to_dict(), **({"stats": stream} if stream else {})},
+        "work": work_d,
+        "options": opts,
+        "chips": chips,
+        "paper_reference": paper_reference(),
+    }
+

@@ -1,0 +1,293 @@
+"""ONNX export: parity with torch (both export paths), dynamic N, no GRU op, MAC counting."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import TensorProto, helper
+from torch.utils.flop_counter import FlopCounterMode
+
+from eventad.export import onnx_export
+from eventad.export.anomaly_head import AnomalyHead
+from eventad.export.image import BasicBlock, Bottleneck, ImageBranch
+from eventad.export.onnx_export import (
+    ParityError,
+    count_macs,
+    export_cnn,
+    export_head,
+    macs_by_op,
+)
+from eventad.runtime.config import ModelConfig, load_config
+from eventad.runtime.errors import InputError
+
+CNN_OUTPUTS = ["fusion0", "fusion1", "fusion2", "fusion3", "fusion4", "det0", "det1"]
+HEAD_INPUTS = ["object_features", "boxes", "h_event", "h_box"]
+HEAD_OUTPUTS = ["risk", "logits", "h_event_out", "h_box_out"]
+
+
+def preprocess(rgb: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """The runtime's frame preprocessing formula: resize (INTER_LINEAR), /255, (x-mean)/std, CHW."""
+    im = cfg.image
+    x = cv2.resize(rgb, (im.input_width, im.input_height), interpolation=cv2.INTER_LINEAR)
+    x = x.astype(np.float32) / 255.0
+    x = (x - np.asarray(im.mean, np.float32)) / np.asarray(im.std, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+
+def road_image(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
+    """A synthetic uint8 RGB road scene: sky/road gradient, lane marks, two boxes, noise."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[: h // 2] = (150, 190, 235)
+    img[h // 2:] = (90, 90, 95)
+    cv2.line(img, (w // 2, h // 2), (w // 2 - 40, h - 1), (240, 240, 240), 3)
+    cv2.rectangle(img, (60, 120), (120, 170), (200, 30, 30), -1)
+    cv2.rectangle(img, (200, 110), (230, 180), (30, 120, 200), -1)
+    noise = rng.integers(-8, 9, img.shape)
+    return np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+
+def trained_like(cfg: ModelConfig, seed: int = 0) -> ImageBranch:
+    """A randomly initialised branch with trained-looking BN: small residual-branch gammas
+    (trained ResNets have them; all-ones makes a chaotic, badly conditioned net) and
+    non-trivial running statistics, so BN folding is exercised."""
+    torch.manual_seed(seed)
+    m = ImageBranch(cfg)
+    g = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                c = mod.num_features
+                mod.running_mean.copy_(0.1 * torch.randn(c, generator=g))
+                mod.running_var.copy_(0.5 + torch.rand(c, generator=g))
+                mod.weight.copy_(0.8 + 0.4 * torch.rand(c, generator=g))
+                mod.bias.copy_(0.1 * torch.randn(c, generator=g))
+        for mod in m.modules():
+            last = mod.bn3 if isinstance(mod, Bottleneck) else (
+                mod.bn2 if isinstance(mod, BasicBlock) else None)
+            if last is not None:
+                last.weight.mul_(0.3)
+    return m.eval()
+
+
+def _dims(vi: onnx.ValueInfoProto) -> list:
+    return [d.dim_param or d.dim_value for d in vi.type.tensor_type.shape.dim]
+
+
+def _torch_macs(module: torch.nn.Module, args: tuple) -> int:
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        module(*args)
+    return fc.get_total_flops() // 2  # FlopCounterMode counts 2 FLOPs per MAC
+
+
+@pytest.fixture(scope="module")
+def tiny_cnn(tmp_path_factory: pytest.TempPathFactory) -> tuple[ImageBranch, dict]:
+    cfg = load_config("tiny")
+    m = trained_like(cfg)
+    out = tmp_path_factory.mktemp("cnn") / "cnn.onnx"
+    return m, export_cnn(m, cfg, out, method="dynamo")
+
+
+@pytest.mark.parametrize("method", ["dynamo", "legacy"])
+def test_cnn_tiny_parity(method: str, tiny_cnn, tmp_path: Path) -> None:
+    cfg = load_config("tiny")
+    if method == "dynamo":
+        m, res = tiny_cnn
+        path = Path(res["path"])
+    else:
+        m = trained_like(cfg)
+        path = tmp_path / "cnn.onnx"
+        res = export_cnn(m, cfg, path, method=method)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["cnn.onnx"]  # no temp left
+    assert res["method"] == method and res["opset"] >= 17
+    assert res["max_abs_error"] <= 1e-4
+    assert set(res["errors"]) == set(CNN_OUTPUTS)
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model)
+    assert [i.name for i in model.graph.input] == ["frame"]
+    assert _dims(model.graph.input[0]) == [1, 3, 128, 160]
+    assert [o.name for o in model.graph.output] == CNN_OUTPUTS
+    # independent check on a preprocessed synthetic road image (the runtime's formula)
+    x = preprocess(road_image(), cfg)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = sess.run(CNN_OUTPUTS, {"frame": x})
+    with torch.no_grad():
+        want = m(torch.from_numpy(x))
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == tuple(w.shape)
+        assert np.abs(g - w.numpy()).max() <= 1e-4
+    assert float(np.abs(want[5].numpy()).max()) > 0.1  # a non-trivial output
+
+
+@pytest.mark.slow
+def test_cnn_paper_parity_and_macs(tmp_path: Path) -> None:
+    cfg = load_config("paper")
+    m = trained_like(cfg)
+    res = export_cnn(m, cfg, tmp_path / "cnn.onnx")
+    assert res["method"] in ("dynamo", "legacy")
+    assert res["max_abs_error"] <= 1e-4
+    assert res["shapes"]["det1"] == [1, 7, 7, 7]
+    want = _torch_macs(m, (torch.zeros(1, 3, 224, 224),))
+    assert abs(res["macs"] - want) <= 0.02 * want
+    # a ResNet-50 trunk alone is about 4.1 GMACs at 224; ours adds head + fusion convs
+    assert 4.1e9 < res["macs"] < 5.5e9
+
+
+def test_cnn_macs_match_flop_counter(tiny_cnn) -> None:
+    m, res = tiny_cnn
+    want = _torch_macs(m, (torch.zeros(1, 3, 128, 160),))
+    assert abs(count_macs(res["path"]) - want) <= 0.02 * want
+    assert res["macs"] == count_macs(res["path"])
+    assert macs_by_op(res["path"])["Conv"] == res["macs"]
+
+
+def test_parity_failure_raises_and_writes_nothing(tmp_path: Path) -> None:
+    cfg = load_config("tiny")
+    m = trained_like(cfg)
+    target = tmp_path / "cnn.onnx"
+    with pytest.raises(ParityError, match="max abs error.*float32 itself differs"):
+        export_cnn(m, cfg, target, method="legacy", atol=0.0)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(InputError, match="method"):
+        export_cnn(m, cfg, target, method="onnx")
+
+
+def _head(cfg: ModelConfig) -> AnomalyHead:
+    torch.manual_seed(0)
+    head = AnomalyHead(cfg)
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for p in head.parameters():  # non-zero biases; everything else keeps its init scale
+            if p.dim() == 1:
+                p.copy_(0.2 * torch.randn(p.shape, generator=g))
+    return head.train()  # export must switch to eval (dropout off) and restore
+
+
+@pytest.mark.parametrize(("name", "method"), [("tiny", "dynamo"), ("tiny", "legacy"),
+                                              ("paper", "auto")])
+def test_head_export(name: str, method: str, tmp_path: Path) -> None:
+    cfg = load_config(name)
+    head = _head(cfg)
+    path = tmp_path / "head.onnx"
+    res = export_head(head, cfg, path, method=method)
+    assert head.training  # restored
+    assert res["max_abs_error"] <= 1e-4 and res["sequence_max_abs_error"] <= 1e-4
+    assert res["sizes"] == [1, 3, 30]
+    model = onnx.load(str(path))
+    ops = {n.op_type for n in model.graph.node}
+    assert "GRU" not in ops and "LSTM" not in ops
+    assert {"Sigmoid", "Tanh"} <= ops and ops & {"MatMul", "Gemm"}
+    assert [i.name for i in model.graph.input] == HEAD_INPUTS
+    assert [o.name for o in model.graph.output] == HEAD_OUTPUTS
+    a = cfg.anomaly
+    C = cfg.object_feature_dim
+    shapes = {v.name: _dims(v) for v in (*model.graph.input, *model.graph.output)}
+    assert shapes["object_features"][1] == C and shapes["h_box_out"][2] == a.box_hidden
+    for key, axis in (("object_features", 0), ("boxes", 0), ("h_event", 1), ("h_box", 1),
+                      ("risk", 0), ("logits", 0), ("h_event_out", 1), ("h_box_out", 1)):
+        assert isinstance(shapes[key][axis], str), key  # symbolic N
+    # an N not used by the export's own checks, three frames fed back
+    head.eval()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    n = 7
+    torch.manual_seed(1)
+    he_t, hb_t = head.initial_state(n)
+    he_o, hb_o = he_t.numpy(), hb_t.numpy()
+    for _ in range(3):
+        f, b = torch.relu(torch.randn(n, C)), torch.rand(n, 4)
+        with torch.no_grad():
+            want = head(f, b, he_t, hb_t)
+        got = sess.run(HEAD_OUTPUTS, {"object_features": f.numpy(), "boxes": b.numpy(),
+                                      "h_event": he_o, "h_box": hb_o})
+        for g_, w in zip(got, want, strict=True):
+            assert g_.shape == tuple(w.shape)
+            assert np.abs(g_ - w.numpy()).max() <= 1e-4
+        he_t, hb_t = want[2], want[3]
+        he_o, hb_o = got[2], got[3]
+    assert np.abs(he_o).max() > 0.05  # the state actually evolved
+    want_macs = _torch_macs(head, (torch.zeros(1, C), torch.zeros(1, 4), *head.initial_state(1)))
+    assert abs(res["macs"] - want_macs) <= 0.02 * want_macs
+
+
+def test_count_macs_on_hand_built_graph() -> None:
+    """Conv, ConvTranspose (grouped), MatMul (batched), Gemm (transA) with MACs by hand."""
+    rng = np.random.default_rng(0)
+
+    def init(name: str, shape: tuple[int, ...]) -> onnx.TensorProto:
+        return helper.make_tensor(name, TensorProto.FLOAT, shape,
+                                  rng.standard_normal(shape).astype(np.float32).ravel())
+
+    nodes = [
+        helper.make_node("Conv", ["x", "w1"], ["c"], strides=[2, 2], pads=[1, 1, 1, 1]),
+        helper.make_node("ConvTranspose", ["c", "w2"], ["d"], group=2, strides=[2, 2]),
+        helper.make_node("MatMul", ["d", "m"], ["e"]),
+        helper.make_node("Gemm", ["a", "g"], ["y"], transA=1),
+    ]
+    graph = helper.make_graph(
+        nodes, "macs",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["B", 4, 16, 16]),
+         helper.make_tensor_value_info("a", TensorProto.FLOAT, [10, 6])],
+        [helper.make_tensor_value_info("e", TensorProto.FLOAT, ["B", 6, 16, 5]),
+         helper.make_tensor_value_info("y", TensorProto.FLOAT, [6, 7])],
+        [init("w1", (8, 4, 3, 3)), init("w2", (8, 3, 2, 2)), init("m", (16, 5)),
+         init("g", (10, 7))],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    conv = 8 * 8 * 8 * (4 * 3 * 3)          # Y [B,8,8,8], per output 4*3*3
+    convt = (8 * 8 * 8) * (3 * 2 * 2)       # X [B,8,8,8]; Y [B,6,16,16]
+    matmul = (6 * 16 * 5) * 16              # [B,6,16,16] @ [16,5]
+    gemm = 6 * 7 * 10                       # A^T [6,10] @ [10,7]
+    got = macs_by_op(model)
+    assert got == {"Conv": conv, "ConvTranspose": convt, "MatMul": matmul, "Gemm": gemm}
+    got3 = macs_by_op(model, {"B": 3})
+    assert got3["Conv"] == 3 * conv and got3["Gemm"] == gemm
+    assert count_macs(model) == conv + convt + matmul + gemm
+    with pytest.raises(InputError, match="no such ONNX file"):
+        count_macs("/nonexistent/model.onnx")
+
+
+def test_auto_falls_back_to_legacy(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    real = onnx_export._torch_export
+
+    def broken_dynamo(*args, **kwargs):
+        if args[6]:  # use_dynamo
+            raise RuntimeError("simulated dynamo failure")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(onnx_export, "_torch_export", broken_dynamo)
+    cfg = load_config("tiny")
+    res = export_head(_head(cfg), cfg, tmp_path / "head.onnx", method="auto")
+    assert res["method"] == "legacy"
+    assert [a["method"] for a in res["attempts"]] == ["dynamo"]
+    assert "simulated dynamo failure" in res["attempts"][0]["error"]
+    assert res["max_abs_error"] <= 1e-4
+
+
+class _TorchGRUHead(torch.nn.Module):
+    """The head with its event state computed by nn.GRU: exports to an ONNX GRU op."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.inner = AnomalyHead(cfg)
+        a = cfg.anomaly
+        self.gru = torch.nn.GRU(cfg.object_feature_dim, a.event_hidden, a.event_layers)
+
+    def forward(self, f, b, he, hb):
+        risk, logits, _, hb2 = self.inner(f, b, he, hb)
+        _, he2 = self.gru(f[None], he)
+        return risk, logits, he2, hb2
+
+
+def test_head_export_refuses_onnx_gru_op(tmp_path: Path) -> None:
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    with pytest.raises(ParityError, match="GRU"):
+        export_head(_TorchGRUHead(cfg), cfg, tmp_path / "head.onnx", method="legacy")
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,232 @@
+"""Chip profiles: every shipped profile loads; schema errors name the file and the key."""
+
+from __future__ import annotations
+
+import re
+from importlib import resources
+
+import pytest
+import tomllib
+
+from eventad.runtime.errors import InputError
+from eventad.runtime.profiles import (
+    list_profiles,
+    load_all_profiles,
+    load_profile,
+)
+
+EXPECTED = {
+    "paper-parker", "paper-xavier", "paper-orin", "paper-atlan", "paper-thor",
+    "jetson-agx-orin-64gb", "jetson-agx-orin-32gb", "jetson-orin-nx-16gb", "jetson-orin-nx-8gb",
+    "jetson-orin-nano-8gb", "jetson-orin-nano-4gb", "drive-agx-orin", "jetson-agx-xavier",
+    "jetson-tx2", "jetson-agx-thor",
+}
+
+# Figures typed in from shared/reference/chips.md (independent of the TOML files).
+PAPER_TABLE = {"paper-parker": (1, "TOPS"), "paper-xavier": (30, "TOPS"),
+               "paper-orin": (254, "TOPS"), "paper-atlan": (1000, "TOPS"),
+               "paper-thor": (2000, "TFLOPS")}
+AGX_ORIN_64_MODES = {  # sparse INT8 GPU / 2 DLAs / total
+    "MAXN": (60, 171, 105, 275), "50W": (50, 109, 92, 200),
+    "30W": (30, 41, 90, 131), "15W": (15, 14, 40, 54),
+}
+MODULE_SPARSE_TOTAL = {"jetson-agx-orin-64gb": 275, "jetson-agx-orin-32gb": 200,
+                       "jetson-orin-nx-16gb": 100, "jetson-orin-nx-8gb": 70,
+                       "jetson-orin-nano-8gb": 40, "jetson-orin-nano-4gb": 20}
+BANDWIDTH = {"jetson-agx-orin-64gb": 204.8, "jetson-agx-orin-32gb": 204.8,
+             "jetson-orin-nx-16gb": 102, "jetson-orin-nx-8gb": 102, "jetson-orin-nano-8gb": 68,
+             "jetson-orin-nano-4gb": 34, "drive-agx-orin": 204.8, "jetson-agx-xavier": 137,
+             "jetson-tx2": 59.7, "jetson-agx-thor": 273}
+
+
+def test_shipped_profiles_are_package_data():
+    files = {p.name for p in resources.files("eventad.profiles").iterdir()}
+    assert {f"{n}.toml" for n in EXPECTED} <= files
+    assert set(list_profiles()) == EXPECTED
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_every_shipped_profile_loads(name):
+    p = load_profile(name)
+    assert p.name == name
+    assert p.compute, "at least one compute figure"
+    for c in p.compute + tuple(c for m in p.power_modes for c in m.compute):
+        assert c.value > 0
+        assert c.figure.source.strip()
+        if c.figure.basis == "derived":
+            assert c.figure.derivation
+        assert c.figure.unit == ("TOPS" if c.precision == "int8" else c.figure.unit)
+    for a in ("gather_efficiency", "dense_efficiency", "bandwidth_efficiency"):
+        fac = p.assumption(a)
+        assert fac is not None and fac.assumption and 0 < fac.value <= 1 and fac.note
+
+
+def test_paper_table_figures_and_atlan_cancelled():
+    for name, (value, unit) in PAPER_TABLE.items():
+        p = load_profile(name)
+        assert p.kind == "paper-table"
+        assert (p.headline.value, p.headline.figure.unit) == (value, unit)
+        assert len(p.compute) == 1
+    assert load_profile("paper-atlan").status == "cancelled"
+    assert load_profile("paper-thor").headline.precision == "fp8"
+    assert all(load_profile(n).status == "released" for n in EXPECTED - {"paper-atlan"})
+
+
+def test_module_figures_match_chips_md():
+    for name, sparse in MODULE_SPARSE_TOTAL.items():
+        p = load_profile(name)
+        assert p.headline.label() == f"total int8 sparse {sparse:g} TOPS"
+        dense = p.find_compute("total", "int8", "dense")
+        assert dense is not None and dense.value == pytest.approx(sparse / 2)
+    for name, bw in BANDWIDTH.items():
+        p = load_profile(name)
+        assert p.memory.bandwidth.value == pytest.approx(bw)
+        assert p.memory.bandwidth.unit == "GB/s"
+
+
+def test_dense_figures_derived_from_sparse_are_half():
+    for p in load_all_profiles():
+        for mode in [None, *[m.name for m in p.power_modes]]:
+            figs = p.compute if mode is None else p.mode(mode).compute
+            for c in figs:
+                if c.sparsity != "dense" or c.figure.basis != "derived":
+                    continue
+                sparse = p.find_compute(c.engine, c.precision, "sparse", mode)
+                if sparse is not None and "sparse / 2" in (c.figure.derivation or ""):
+                    assert c.value == pytest.approx(sparse.value / 2), (p.name, mode, c.label())
+
+
+def test_agx_orin_64gb_power_modes():
+    p = load_profile("jetson-agx-orin-64gb")
+    assert [m.name for m in p.power_modes] == list(AGX_ORIN_64_MODES)
+    for name, (watts, gpu, dla, total) in AGX_ORIN_64_MODES.items():
+        m = p.mode(name)
+        assert m.watts == watts
+        assert p.find_compute("gpu", "int8", "sparse", name).value == gpu
+        assert p.find_compute("dla", "int8", "sparse", name).value == dla
+        assert p.find_compute("total", "int8", "sparse", name).value == total
+        assert p.find_compute("gpu", "int8", "dense", name).value == pytest.approx(gpu / 2)
+    with pytest.raises(InputError, match="no power mode 'TURBO'"):
+        p.mode("TURBO")
+
+
+def test_missing_figures_are_absent_not_zero():
+    thor = load_profile("jetson-agx-thor")
+    assert thor.find_compute("total", "int8", "dense") is None
+    assert thor.find_compute("gpu", "fp32", "dense") is None
+    assert load_profile("drive-agx-orin").memory.size is None
+    assert load_profile("paper-orin").memory.bandwidth is None
+    nano = load_profile("jetson-orin-nano-8gb")
+    assert nano.find_compute("dla", "int8", "sparse") is None  # the Nano has no DLA
+    super_mode = nano.mode("MAXN Super")
+    assert super_mode.memory.bandwidth.value == 102 and super_mode.watts == 25
+
+
+def test_drive_orin_dense_figure_is_labelled_assumption():
+    c = load_profile("drive-agx-orin").find_compute("total", "int8", "dense")
+    assert c.value == 127 and c.figure.assumption and c.figure.basis == "derived"
+
+
+# --------------------------------------------------------------------------- schema errors
+
+VALID = """\
+schema = 1
+name = "my-chip"
+display_name = "My chip"
+kind = "module"
+status = "released"
+source = "test"
+
+[[compute]]
+engine = "gpu"
+precision = "int8"
+sparsity = "dense"
+value = 10
+unit = "TOPS"
+basis = "vendor-peak"
+source = "test"
+
+[memory.bandwidth]
+value = 100
+unit = "GB/s"
+basis = "vendor-peak"
+source = "test"
+
+[[power_modes]]
+name = "10W"
+watts = 10
+source = "test"
+
+[assumptions.gather_efficiency]
+value = 0.1
+unit = "fraction"
+assumption = true
+note = "test"
+"""
+
+
+def _write(tmp_path, text, name="my-chip"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_valid_fixture_loads(tmp_path):
+    p = load_profile(_write(tmp_path, VALID))
+    assert p.find_compute("gpu", "int8", "dense").value == 10
+    assert p.memory.bandwidth.value == 100 and p.power_modes[0].watts == 10
+    assert tomllib.loads(VALID)["name"] == p.name
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "what"),
+    [
+        ('unit = "TOPS"\n', "", "compute[0].unit", "missing key"),
+        ('unit = "TOPS"', 'unit = "GOPS"', "compute[0].unit", "wrong unit"),
+        ('unit = "TOPS"', 'unit = "TFLOPS"', "compute[0].unit", "'TOPS'"),
+        ("value = 10\n", "valu = 10\n", "compute[0].valu", "unknown key"),
+        ('unit = "GB/s"', 'unit = "GB"', "memory.bandwidth.unit", "wrong unit"),
+        ('unit = "fraction"', 'unit = "percent"', "assumptions.gather_efficiency.unit",
+         "wrong unit"),
+        ("value = 0.1", "value = 1.5", "assumptions.gather_efficiency.value", "<= 1"),
+        ("value = 10\n", "value = 0\n", "compute[0].value", "> 0"),
+        ('sparsity = "dense"', 'sparsity = "half"', "compute[0].sparsity", "'sparse'"),
+        ('basis = "vendor-peak"\nsource = "test"\n\n[memory',
+         'basis = "derived"\nsource = "test"\n\n[memory', "compute[0].derivation",
+         "how it was derived"),
+        ('kind = "module"', 'kind = "host"', "compute[0].basis", "host profile"),
+        ('status = "released"', 'status = "shipping?"', "status", "'cancelled'"),
+        ('name = "my-chip"', 'name = "other"', "name", "my-chip"),
+        ('schema = 1', 'schema = 2', "schema", "expected 1"),
+        ('watts = 10', 'watts = "10"', "power_modes[0].watts", "a number"),
+        ('source = "test"\n\n[[compute]]', 'source = "test"\ncolour = "red"\n\n[[compute]]',
+         "colour", "unknown key"),
+        ('display_name = "My chip"\n', "", "display_name", "missing key"),
+        ("assumption = true", "assumption = false", "assumptions.gather_efficiency.source",
+         "measurement"),
+    ],
+)
+def test_schema_errors_name_file_and_key(tmp_path, old, new, key, what):
+    assert old in VALID
+    path = _write(tmp_path, VALID.replace(old, new, 1))
+    with pytest.raises(InputError) as exc:
+        load_profile(path)
+    msg = str(exc.value)
+    assert msg.startswith(str(path)), msg
+    assert f": {key}:" in msg or msg.endswith(f": {key}") or f": {key}: " in msg, msg
+    assert what in msg, msg
+
+
+def test_duplicate_compute_figure_is_an_error(tmp_path):
+    block = VALID[VALID.index("[[compute]]"): VALID.index("[memory")]
+    path = _write(tmp_path, VALID.replace(block, block + block, 1))
+    with pytest.raises(InputError, match=re.escape("compute[1]") + ".*duplicate"):
+        load_profile(path)
+
+
+def test_invalid_toml_and_unknown_name(tmp_path):
+    path = _write(tmp_path, "name = [unclosed")
+    with pytest.raises(InputError, match=re.escape(str(path)) + ".*not valid TOML"):
+        load_profile(path)
+    with pytest.raises(InputError, match="unknown chip profile 'no-such-chip'.*paper-orin"):
+        load_profile("no-such-chip")
