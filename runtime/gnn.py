@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eventad.runtime import int8
 from eventad.runtime.graph import GraphParams, build_event_graph
 from eventad.runtime.pooling import PoolResult, reduce_features, voxel_pool
 from eventad.runtime.sampling import bilinear_sample, normalised_positions
@@ -112,6 +113,8 @@ class GraphOutput:
 def spline_conv(x: np.ndarray, pos: np.ndarray, src: np.ndarray, dst: np.ndarray,
                 w: SplineWeights, width: int, height: int) -> np.ndarray:
     """S(x) for node features x [N, C_in] on edges src -> dst; returns [N, C_out] float32."""
+    if not isinstance(w, SplineWeights):  # int8 layer (runtime/int8.py) computes itself
+        return w.apply(x, pos, src, dst, width, height)
     n = x.shape[0]
     out = x @ w.root + w.bias
     if src.shape[0] == 0:
@@ -119,25 +122,27 @@ def spline_conv(x: np.ndarray, pos: np.ndarray, src: np.ndarray, dst: np.ndarray
     dx = pos[src, 0] - pos[dst, 0]
     dy = pos[src, 1] - pos[dst, 1]
     c_out = w.root.shape[1]
+    agg = np.zeros((n, c_out), dtype=np.float32)
     if w.mode == "lut":
+        # Edges sorted by (LUT row, dst): per row one gather-matmul, then a segment sum per dst
+        # (dsts are unique within a segment list, so a plain indexed add is exact).
         rows = lut_index(dx, dy, w.radius)
-        order = np.argsort(rows, kind="stable")
-        rows_sorted = rows[order]
-        bounds = np.flatnonzero(np.diff(rows_sorted)) + 1
-        starts = np.concatenate([[0], bounds])
-        ends = np.concatenate([bounds, [rows_sorted.shape[0]]])
-        msgs = np.empty((src.shape[0], c_out), dtype=np.float32)
-        src_sorted = src[order]
-        for s, e in zip(starts, ends):
-            msgs[order[s:e]] = x[src_sorted[s:e]] @ w.table[rows_sorted[s]]
+        order = np.argsort(rows * n + dst, kind="stable")
+        rows_s, dst_s = rows[order], dst[order]
+        xs = x[src[order]]
+        bounds = np.concatenate([[0], np.flatnonzero(np.diff(rows_s)) + 1, [rows_s.shape[0]]])
+        for s, e in zip(bounds[:-1], bounds[1:]):
+            msgs = xs[s:e] @ w.table[rows_s[s]]
+            d = dst_s[s:e]
+            starts = np.concatenate([[0], np.flatnonzero(np.diff(d)) + 1])
+            agg[d[starts]] += np.add.reduceat(msgs, starts, axis=0)
     else:
         kk = w.table.shape[0]
         index, weight = spline_basis(edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size)
         z = (x @ w.table.transpose(1, 0, 2).reshape(x.shape[1], kk * c_out)).reshape(n * kk, c_out)
         gathered = z[src[:, None] * kk + index]  # [E, 4, C_out]
         msgs = np.einsum("ek,eko->eo", weight.astype(np.float32), gathered)
-    agg = np.zeros((n, c_out), dtype=np.float64)
-    np.add.at(agg, dst, msgs)
+        np.add.at(agg, dst, msgs)
     return (out + agg).astype(np.float32)
 
 
@@ -168,6 +173,8 @@ class GraphNetwork:
             name = layer["name"]
 
             def conv(part: str, layer=layer, name=name) -> SplineWeights:
+                if int8.is_int8(layer, part):  # written by `eventad quantize`
+                    return int8.spline_weights(arrays, layer, part, k)
                 mode = layer["mode"]
                 table = arrays[f"{name}.{part}.{'lut' if mode == 'lut' else 'kernel'}"]
                 if mode == "lut":
@@ -178,7 +185,9 @@ class GraphNetwork:
                                      float(layer["max_offset"]), k)
 
             pool = layer.get("pool")
-            stages.append(Stage(name, conv("conv_a"), conv("conv_b"), arrays[f"{name}.skip.weight"],
+            skip = (int8.linear(arrays, layer, "skip") if int8.is_int8(layer, "skip")
+                    else arrays[f"{name}.skip.weight"])
+            stages.append(Stage(name, conv("conv_a"), conv("conv_b"), skip,
                                 arrays[f"{name}.skip.bias"],
                                 tuple(pool["grid"]) if pool else None,
                                 pool["reduce"] if pool else None))

@@ -107,7 +107,7 @@ def build_event_graph(
         src = np.concatenate(src_parts)
         dst = np.concatenate(dst_parts)
         # newest first per destination: sort by (dst, -src), keep the first k_max of each dst
-        o = np.lexsort((-src, dst))
+        o = np.argsort(dst * n + (n - 1 - src), kind="stable")  # one int64 key: (dst, -src)
         src, dst = src[o], dst[o]
         starts = np.searchsorted(dst, dst, side="left")
         rank = np.arange(dst.shape[0]) - starts

@@ -1,16 +1,17 @@
 """Streamed summary statistics of an event stream (private helper of `EventSource.info`).
 
-Placeholder until ``eventad.runtime.stream_stats`` exists; the lead merges the two.
+The rate definitions are those of ``eventad.runtime.stream_stats`` (the tests check that the
+two agree); this helper differs in memory: it keeps one count per *non-empty* window, so a
+stream with huge time gaps (a corrupt or concatenated file) costs O(events), not O(span / W).
 
 Definitions (t in microseconds, W = ``window_us``, default 10 ms):
 - windows k = floor((t - t_first) / W), k = 0 .. K with K = floor((t_last - t_first) / W);
-  every window in that range counts, empty ones included (K + 1 windows);
-- rate of window k = n_k / (W * 1e-6) events per second;
-- rate_mean_ev_per_s = count / ((K + 1) W * 1e-6) (the mean of the window rates);
+  every window in that range counts, empty ones included (K + 1 windows, the last partial);
+- rate of window k = n_k * 1e6 / W events per second;
+- rate_mean_ev_per_s = count * 1e6 / (t_last - t_first) (None when all events share one t);
 - rate_p99_ev_per_s = the 99th percentile of the K + 1 window rates, numpy's default linear
   interpolation;
 - on_fraction = (number of events with p = +1) / count.
-Memory: one count per non-empty window (empty windows are only counted), so O(min(count, K)).
 """
 
 from __future__ import annotations
@@ -89,10 +90,12 @@ class EventStats:
         }
         if self.count == 0:
             return out
-        n_windows = (self.t_last - self.t_first) // self.window_us + 1
+        span = self.t_last - self.t_first
+        n_windows = span // self.window_us + 1
         counts = np.concatenate(self._counts)
-        w_s = self.window_us * 1e-6
-        out["rate_mean_ev_per_s"] = self.count / (n_windows * w_s)
-        out["rate_p99_ev_per_s"] = _percentile_with_zeros(counts, n_windows - len(counts), 99) / w_s
+        if span > 0:
+            out["rate_mean_ev_per_s"] = self.count * 1e6 / span
+        p99 = _percentile_with_zeros(counts, n_windows - len(counts), 99)
+        out["rate_p99_ev_per_s"] = p99 * 1e6 / self.window_us
         out["on_fraction"] = self.n_on / self.count
         return out

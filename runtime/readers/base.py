@@ -16,7 +16,7 @@ window), never the whole file.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,9 @@ from eventad.runtime.errors import InputError
 from eventad.runtime.events import EVENT_DTYPE
 
 DEFAULT_CHUNK_EVENTS = 1 << 19  # 524288 events = 6.5 MiB decoded
+# read_all preallocates the output from the header's count only up to this size, so a header
+# that claims more events than the file holds cannot trigger a huge allocation up front
+PREALLOCATE_MAX_BYTES = 1 << 30
 U2_MAX = int(np.iinfo(np.uint16).max)
 I8_MAX = int(np.iinfo(np.int64).max)
 
@@ -164,6 +167,18 @@ class StreamChecker:
         return ev
 
 
+def bisect_time(n: int, t_at: Callable[[int], int], t_us: int) -> int:
+    """First index i in [0, n] with t_at(i) >= t_us for non-decreasing t (O(log n) reads)."""
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if t_at(mid) < t_us:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 def _concat(parts: list[np.ndarray]) -> np.ndarray:
     if not parts:
         return np.empty(0, dtype=EVENT_DTYPE)
@@ -222,6 +237,8 @@ class EventSource:
                 continue
             if t_start_us is not None and int(ev["t"][0]) < t_start_us:
                 ev = ev[int(np.searchsorted(ev["t"], t_start_us, "left")):]
+                if len(ev) == 0:
+                    continue
             if t_end_us is not None and int(ev["t"][-1]) >= t_end_us:
                 ev = ev[: int(np.searchsorted(ev["t"], t_end_us, "left"))]
                 if len(ev):
@@ -252,7 +269,19 @@ class EventSource:
     def read_all(self, *, t_start_us: int | None = None,
                  t_end_us: int | None = None) -> np.ndarray:
         """All events (or those in [t_start_us, t_end_us)) in one EVENT_DTYPE array."""
-        return _concat(list(self.chunks(t_start_us=t_start_us, t_end_us=t_end_us)))
+        chunks = self.chunks(t_start_us=t_start_us, t_end_us=t_end_us)
+        if (self.count is None or t_start_us is not None or t_end_us is not None
+                or self.count * EVENT_DTYPE.itemsize > PREALLOCATE_MAX_BYTES):
+            return _concat(list(chunks))
+        out = np.empty(self.count, dtype=EVENT_DTYPE)  # one copy per chunk, no final concat
+        n = 0
+        for ev in chunks:
+            if n + len(ev) > len(out):
+                raise InputError(self.path, "more events than the header says", field="events",
+                                 expected=f"{self.count} events")
+            out[n:n + len(ev)] = ev
+            n += len(ev)
+        return out[:n]
 
     def info(self, window_us: int = 10_000) -> dict[str, Any]:
         """Streamed statistics (see `eventad.runtime.readers._stats`) plus format and path."""
