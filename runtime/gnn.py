@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from eventad.runtime import int8
@@ -110,40 +111,57 @@ class GraphOutput:
     counts: dict[str, int] = field(default_factory=dict)
 
 
+def edge_terms(pos: np.ndarray, src: np.ndarray, dst: np.ndarray, w: SplineWeights,
+               width: int, height: int):
+    """What a stage's convs need per edge: LUT rows (mode "lut") or (basis index, weight)."""
+    dx = pos[src, 0] - pos[dst, 0]
+    dy = pos[src, 1] - pos[dst, 1]
+    if w.mode == "lut":
+        return lut_index(dx, dy, w.radius)
+    index, weight = spline_basis(edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size)
+    return index, weight.astype(np.float32)
+
+
 def spline_conv(x: np.ndarray, pos: np.ndarray, src: np.ndarray, dst: np.ndarray,
-                w: SplineWeights, width: int, height: int) -> np.ndarray:
-    """S(x) for node features x [N, C_in] on edges src -> dst; returns [N, C_out] float32."""
+                w: SplineWeights, width: int, height: int, terms=None) -> np.ndarray:
+    """S(x) for node features x [N, C_in] on edges src -> dst; returns [N, C_out] float32.
+
+    ``terms``: `edge_terms` of this graph, shared by the convs of a stage (computed if None).
+    """
     if not isinstance(w, SplineWeights):  # int8 layer (runtime/int8.py) computes itself
         return w.apply(x, pos, src, dst, width, height)
     n = x.shape[0]
     out = x @ w.root + w.bias
     if src.shape[0] == 0:
         return out.astype(np.float32)
-    dx = pos[src, 0] - pos[dst, 0]
-    dy = pos[src, 1] - pos[dst, 1]
+    if terms is None:
+        terms = edge_terms(pos, src, dst, w, width, height)
     c_out = w.root.shape[1]
     agg = np.zeros((n, c_out), dtype=np.float32)
     if w.mode == "lut":
-        # Edges sorted by (LUT row, dst): per row one gather-matmul, then a segment sum per dst
-        # (dsts are unique within a segment list, so a plain indexed add is exact).
-        rows = lut_index(dx, dy, w.radius)
-        order = np.argsort(rows * n + dst, kind="stable")
-        rows_s, dst_s = rows[order], dst[order]
-        xs = x[src[order]]
-        bounds = np.concatenate([[0], np.flatnonzero(np.diff(rows_s)) + 1, [rows_s.shape[0]]])
-        for s, e in zip(bounds[:-1], bounds[1:]):
-            msgs = xs[s:e] @ w.table[rows_s[s]]
-            d = dst_s[s:e]
-            starts = np.concatenate([[0], np.flatnonzero(np.diff(d)) + 1])
-            agg[d[starts]] += np.add.reduceat(msgs, starts, axis=0)
+        _lut_messages(np.ascontiguousarray(x, dtype=np.float32), src, dst, terms, w.table, agg)
     else:
+        index, weight = terms
         kk = w.table.shape[0]
-        index, weight = spline_basis(edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size)
         z = (x @ w.table.transpose(1, 0, 2).reshape(x.shape[1], kk * c_out)).reshape(n * kk, c_out)
         gathered = z[src[:, None] * kk + index]  # [E, 4, C_out]
-        msgs = np.einsum("ek,eko->eo", weight.astype(np.float32), gathered)
-        np.add.at(agg, dst, msgs)
-    return (out + agg).astype(np.float32)
+        np.add.at(agg, dst, np.einsum("ek,eko->eo", weight, gathered))
+    out += agg
+    return out.astype(np.float32, copy=False)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lut_messages(x, src, dst, rows, table, agg):  # pragma: no cover - compiled
+    """agg[dst_e] += x[src_e] @ table[rows_e] for every edge e (one gather + one mat-vec)."""
+    c_in = x.shape[1]
+    c_out = table.shape[2]
+    for e in range(src.shape[0]):
+        s, d, r = src[e], dst[e], rows[e]
+        for c in range(c_in):
+            v = x[s, c]
+            if v != 0.0:
+                for o in range(c_out):
+                    agg[d, o] += v * table[r, c, o]
 
 
 def _relu(a: np.ndarray) -> np.ndarray:
@@ -225,8 +243,10 @@ class GraphNetwork:
             counts[f"nodes.{st.name}"] = int(pos.shape[0])
             counts[f"edges.{st.name}"] = int(src.shape[0])
             xin = np.concatenate([x, normalised_positions(pos[:, 0], pos[:, 1], w_, h_)], axis=1)
-            h = _relu(spline_conv(xin, pos, src, dst, st.conv_a, w_, h_))
-            out = _relu(spline_conv(h, pos, src, dst, st.conv_b, w_, h_)
+            terms = (edge_terms(pos, src, dst, st.conv_a, w_, h_)
+                     if isinstance(st.conv_a, SplineWeights) else None)
+            h = _relu(spline_conv(xin, pos, src, dst, st.conv_a, w_, h_, terms))
+            out = _relu(spline_conv(h, pos, src, dst, st.conv_b, w_, h_, terms)
                         + xin @ st.skip_weight + st.skip_bias).astype(np.float32)
             outputs.append(GraphState(pos, out, src, dst))
             if g.pool is None:

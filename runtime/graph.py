@@ -1,4 +1,4 @@
-"""The event graph builder (the one implementation; the torch model uses it too).
+"""The event graph builder (the one implementation; the torch model and the async runtime use it).
 
 Definition (DAGr, shared/reference/model.md):
 - each event i connects to older events j (lower index; events are sorted by time) whose pixel
@@ -7,16 +7,18 @@ Definition (DAGr, shared/reference/model.md):
 - neighbours are taken newest first, at most ``max_neighbors`` counting the self edge i -> i;
 - edges point from the older event (source) to the newer one (destination).
 
-Vectorised: events are sorted by (pixel, index) once; for every offset of the square two
-binary searches find, per event, the run of candidate events at that neighbouring pixel. A pixel
-can contribute at most ``max_neighbors - 1`` candidates, so the global newest-first selection is
-exact after taking at most that many per pixel.
+Implementation: one pass over the events in time order (numba). Each pixel keeps a ring of its
+newest ``min(max_neighbors - 1, fifo_depth)`` events (no deeper entry can ever be selected);
+an event reads the rings of the (2r+1)^2 pixels around it newest first into a sorted top-k
+list, leaving a pixel at the time gate or as soon as its entries are older than the current
+k-th newest.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 
@@ -39,6 +41,52 @@ class GraphParams:
                    g.max_neighbors, g.fifo_depth)
 
 
+@numba.njit(cache=True, nogil=True)
+def _build(x, y, t, width, height, r, gate, k_max, per_pixel):  # pragma: no cover - compiled
+    n = x.shape[0]
+    ring = np.empty((width * height, per_pixel), np.int64)
+    head = np.zeros(width * height, np.int64)  # number of events pushed per pixel
+    src = np.empty(n * (k_max + 1), np.int64)
+    dst = np.empty(n * (k_max + 1), np.int64)
+    top = np.empty(k_max + 1, np.int64)  # selected neighbours, newest (largest index) first
+    m = 0
+    for i in range(n):
+        xi, yi, ti = x[i], y[i], t[i]
+        found = 0
+        for yy in range(max(yi - r, 0), min(yi + r + 1, height)):
+            for xx in range(max(xi - r, 0), min(xi + r + 1, width)):
+                q = yy * width + xx
+                c = min(head[q], per_pixel)
+                slot = (head[q] - 1) % per_pixel if c > 0 else 0
+                for _ in range(c):  # this pixel's ring, newest first
+                    j = ring[q, slot]
+                    slot = slot - 1 if slot > 0 else per_pixel - 1
+                    if ti - t[j] > gate:
+                        break  # older entries of this pixel are outside the gate too
+                    if found == k_max and j < top[k_max - 1]:
+                        break  # older entries of this pixel cannot enter the top k either
+                    # insert j into the descending top list
+                    p = found if found < k_max else k_max - 1
+                    while p > 0 and top[p - 1] < j:
+                        top[p] = top[p - 1]
+                        p -= 1
+                    top[p] = j
+                    if found < k_max:
+                        found += 1
+        src[m] = i
+        dst[m] = i
+        m += 1
+        for k in range(found):
+            src[m] = top[k]
+            dst[m] = i
+            m += 1
+        if k_max > 0:
+            q = yi * width + xi
+            ring[q, head[q] % per_pixel] = i
+            head[q] += 1
+    return src[:m], dst[:m]
+
+
 def build_event_graph(
     x: np.ndarray, y: np.ndarray, t: np.ndarray, params: GraphParams
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -48,75 +96,9 @@ def build_event_graph(
     Returns int64 arrays [E] sorted by dst, then newest source first; every event has its self
     edge first (src == dst), then up to ``max_neighbors - 1`` older neighbours.
     """
-    n = int(x.shape[0])
-    if n == 0:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty
-    x = x.astype(np.int64)
-    y = y.astype(np.int64)
-    t = t.astype(np.int64)
     k_max = params.max_neighbors - 1
-    per_pixel = min(k_max, params.fifo_depth)
-    idx = np.arange(n, dtype=np.int64)
-    if per_pixel <= 0:
-        return idx.copy(), idx.copy()
-
-    w = params.width
-    pix = y * w + x
-    order = np.lexsort((idx, pix))  # by pixel, then by age
-    pix_sorted = pix[order]
-    t_rel = t - t.min()
-    span = int(t_rel.max()) + 2
-    key_idx = pix_sorted * n + order  # monotone within the sorted array
-    key_t = pix_sorted * span + t_rel[order]
-    t_lo = np.maximum(t_rel - params.time_gate_us, 0)
-
-    r = params.radius_px
-    # Queries walk the events in (pixel, age) order, so both key sequences below are increasing
-    # and numpy's searchsorted runs much faster than on unsorted queries.
-    xs, ys = x[order], y[order]
-    t_lo_sorted = t_lo[order]
-    src_parts: list[np.ndarray] = []
-    dst_parts: list[np.ndarray] = []
-    for dy in range(-r, r + 1):
-        yy = ys + dy
-        for dx in range(-r, r + 1):
-            xx = xs + dx
-            inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < params.height)
-            if not inside.any():
-                continue
-            dst = order[inside]
-            q = pix_sorted[inside] + (dy * w + dx)
-            hi = np.searchsorted(key_idx, q * n + dst, side="left")  # older than dst
-            lo = np.searchsorted(key_t, q * span + t_lo_sorted[inside], side="left")  # in the gate
-            lo = np.maximum(lo, hi - per_pixel)
-            count = hi - lo
-            keep = count > 0
-            if not keep.any():
-                continue
-            count = count[keep]
-            dst = dst[keep]
-            hi = hi[keep]
-            # positions hi-1, hi-2, ..., hi-count for each dst
-            total = int(count.sum())
-            step = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
-            src_parts.append(order[np.repeat(hi, count) - 1 - step])
-            dst_parts.append(np.repeat(dst, count))
-
-    if src_parts:
-        src = np.concatenate(src_parts)
-        dst = np.concatenate(dst_parts)
-        # newest first per destination: sort by (dst, -src), keep the first k_max of each dst
-        o = np.argsort(dst * n + (n - 1 - src), kind="stable")  # one int64 key: (dst, -src)
-        src, dst = src[o], dst[o]
-        starts = np.searchsorted(dst, dst, side="left")
-        rank = np.arange(dst.shape[0]) - starts
-        keep = rank < k_max
-        src, dst = src[keep], dst[keep]
-    else:
-        src = dst = np.zeros(0, dtype=np.int64)
-    # prepend self edges and order by dst (stable: self edge first)
-    all_src = np.concatenate([idx, src])
-    all_dst = np.concatenate([idx, dst])
-    o = np.argsort(all_dst, kind="stable")
-    return all_src[o], all_dst[o]
+    per_pixel = max(0, min(k_max, params.fifo_depth))
+    return _build(np.ascontiguousarray(x, dtype=np.int64), np.ascontiguousarray(y, dtype=np.int64),
+                  np.ascontiguousarray(t, dtype=np.int64), int(params.width), int(params.height),
+                  int(params.radius_px), int(params.time_gate_us), int(k_max) if per_pixel else 0,
+                  int(max(per_pixel, 1)))

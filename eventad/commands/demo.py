@@ -61,7 +61,7 @@ def format_human(r: dict) -> str:
 
     sim = r["simulate"]
     gt = sim.get("ground_truth", {})
-    lines = [f"== clip: {sim.get('path', '')}  ({sim.get('events', '?')} events, "
+    lines = [f"== clip: {sim.get('path', '')}  ({sim.get('n_events', 0)} events, {sim.get('event_rate_mev_s', 0):.2f} M ev/s, "
              f"risky track {gt.get('risky_track_ids')}, anomaly from "
              f"{gt.get('anomaly_start_us', 0) / 1e6:.2f} s)", "",
              "== export", export_cmd.format_human(r["export"]), "",

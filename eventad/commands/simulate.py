@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write a dataset of --count clips with train/val/test splits")
     parser.add_argument("--count", type=int, default=None,
                         help="clips in the dataset (with --dataset; default: 20)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    parser.add_argument("--force", "--overwrite", dest="overwrite", action="store_true", help="replace an existing --out")
 
 
 def run(args: argparse.Namespace) -> dict:
