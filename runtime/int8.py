@@ -1,0 +1,374 @@
+"""Int8 graph layers on CPU: int8 weights and activations, int32 accumulation, dequantise.
+
+Written by `eventad quantize` (docs/quantize.md); dispatched to by `eventad.runtime.gnn` when a
+layer of the manifest's ``graph`` section says ``precision: {part: "int8"}``.
+
+Quantisation (all scales float32):
+    activations  x ~ s_x (q - z),  q uint8 codes;  symmetric int8: q = clip(rint(x / s_x), -127,
+                 127) + 128 and z = 128 (so the zero point of the int8 value is 0); asymmetric
+                 uint8: q = clip(rint(x / s_x) + z, 0, 255)
+    weights      W[..., c] ~ s_w[c] W_q[..., c],  W_q int8 in [-127, 127] (symmetric, per output
+                 channel c, or one scale for the tensor)
+A product x W is computed as ``s_x s_w[c] * sum_k (q_k - z) W_q[k, c]`` with the sum in int32.
+
+Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/gnn.py), int8:
+- mode "lut":    per edge m_e = (q_src - z) LUT_q[row_e] (int32), summed over the edges into
+                 each node in int32 (exact, order-free), dequantised once: s_x s_lut[c] sum_e m_e.
+- mode "kernel": z = (q - z) [R | K_0 | ... | K_24] in one int32 product, dequantised, then the
+                 four basis weights per edge (float32) and the edge sum (float32).
+The root term is dequantised with its own scales; the bias stays float32.
+
+Integer products use onnxruntime's ``MatMulInteger`` (uint8 x int8 -> int32; VNNI kernels on
+x86) through one tiny model encoded here without the ``onnx`` package (the runtime does not
+depend on it). At first use a probe with extreme codes checks it is exact (AVX2 CPUs without
+VNNI can saturate 16-bit pair sums); if not, an exact float32/float64 BLAS product is used.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+
+PARTS = ("conv_a", "conv_b", "skip")
+ACT_DTYPES = ("int8", "uint8")
+SYMMETRIC_ZERO_POINT = 128  # uint8 code of the int8 value 0
+
+
+# --------------------------------------------------------------------------------------------
+# quantisation parameters
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ActQuant:
+    """Activation quantiser: real = scale (code - zero_point), codes uint8.
+
+    ``dtype`` "int8": symmetric, value zero point 0 (code zero point 128, values -127..127);
+    "uint8": asymmetric, zero point 0..255.
+    """
+
+    scale: float
+    zero_point: int  # of the stored dtype: 0 for int8, 0..255 for uint8
+    dtype: str = "int8"
+
+    def __post_init__(self) -> None:
+        if self.dtype not in ACT_DTYPES:
+            raise ValueError(f"activation dtype {self.dtype!r}; expected one of {ACT_DTYPES}")
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"activation scale {self.scale!r}; expected a finite number > 0")
+        if self.dtype == "int8" and self.zero_point != 0:
+            raise ValueError(f"int8 activations are symmetric: zero point 0, got {self.zero_point}")
+        if self.dtype == "uint8" and not 0 <= self.zero_point <= 255:
+            raise ValueError(f"uint8 zero point {self.zero_point}; expected 0..255")
+
+    @property
+    def code_zero_point(self) -> int:
+        """Zero point in the uint8 code domain fed to the integer product."""
+        return SYMMETRIC_ZERO_POINT if self.dtype == "int8" else int(self.zero_point)
+
+    def codes(self, x: np.ndarray) -> np.ndarray:
+        """Quantise float x (any shape) to uint8 codes (round half to even, saturate)."""
+        v = np.rint(np.asarray(x, dtype=np.float32) * np.float32(1.0 / self.scale))
+        if self.dtype == "int8":
+            return (np.clip(v, -127, 127) + SYMMETRIC_ZERO_POINT).astype(np.uint8)
+        return np.clip(v + self.zero_point, 0, 255).astype(np.uint8)
+
+    def dequantize(self, codes: np.ndarray) -> np.ndarray:
+        return (codes.astype(np.float32) - self.code_zero_point) * np.float32(self.scale)
+
+
+def quantize_weight(w: np.ndarray, per_channel: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 weights, one scale per output channel (last axis) or per tensor.
+
+    Returns (w_q int8 same shape, scale float32 [C_out] or [1]); s = max |w| / 127 (1 where the
+    channel is all zero), w_q = clip(rint(w / s), -127, 127).
+    """
+    w = np.asarray(w, dtype=np.float32)
+    flat = np.abs(w.reshape(-1, w.shape[-1]))
+    amax = flat.max(axis=0) if per_channel else np.array([flat.max(initial=0.0)], np.float32)
+    scale = np.where(amax > 0, amax / 127.0, 1.0).astype(np.float32)
+    wq = np.clip(np.rint(w / scale), -127, 127).astype(np.int8)
+    return wq, scale
+
+
+# --------------------------------------------------------------------------------------------
+# integer matrix product: onnxruntime MatMulInteger, exact BLAS fallback
+# --------------------------------------------------------------------------------------------
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _len_field(num: int, payload: bytes) -> bytes:
+    return _varint(num << 3 | 2) + _varint(len(payload)) + payload
+
+
+def _int_field(num: int, value: int) -> bytes:
+    return _varint(num << 3) + _varint(value)
+
+
+def _str_field(num: int, text: str) -> bytes:
+    return _len_field(num, text.encode())
+
+
+def _value_info(name: str, elem_type: int, dims: tuple[int | str, ...]) -> bytes:
+    """ValueInfoProto: name 1, type 2 {tensor_type 1 {elem_type 1, shape 2 {dim 1 {value 1 |
+    param 2}}}} (onnx.proto field numbers)."""
+    shape = b"".join(_len_field(1, _str_field(2, d) if isinstance(d, str) else _int_field(1, d))
+                     for d in dims)
+    tensor = _int_field(1, elem_type) + _len_field(2, shape)
+    return _str_field(1, name) + _len_field(2, _len_field(1, tensor))
+
+
+def matmul_integer_model() -> bytes:
+    """ONNX ModelProto bytes: Y int32 [M, N] = MatMulInteger(A uint8 [M, K], B int8 [K, N], a_zp).
+
+    Field numbers from onnx.proto (ModelProto: ir_version 1, graph 7, opset_import 8;
+    GraphProto: node 1, name 2, input 11, output 12; NodeProto: input 1, output 2, name 3,
+    op_type 4). Element types: UINT8 2, INT8 3, INT32 6. Opset 13, IR version 7.
+    """
+    node = b"".join(_str_field(1, s) for s in ("A", "B", "a_zero_point"))
+    node += _str_field(2, "Y") + _str_field(3, "mmi") + _str_field(4, "MatMulInteger")
+    graph = _len_field(1, node) + _str_field(2, "eventad_int8_matmul")
+    graph += _len_field(11, _value_info("A", 2, ("M", "K")))
+    graph += _len_field(11, _value_info("B", 3, ("K", "N")))
+    graph += _len_field(11, _value_info("a_zero_point", 2, ()))
+    graph += _len_field(12, _value_info("Y", 6, ("M", "N")))
+    opset = _str_field(1, "") + _int_field(2, 13)
+    return _int_field(1, 7) + _str_field(2, "eventad") + _len_field(7, graph) + _len_field(8, opset)
+
+
+def matmul_reference(a_codes: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
+    """Exact (a - zero_point) @ b in int32 by BLAS on integer-valued floats.
+
+    float32 is exact while K * 255 * 127 < 2^24 (K < 518: every partial sum is an integer
+    below 2^24); float64 beyond.
+    """
+    k = a_codes.shape[-1]
+    ftype = np.float32 if k * 255 * 127 < 2**24 else np.float64
+    prod = (a_codes.astype(ftype) - ftype(zero_point)) @ b.astype(ftype)
+    return prod.astype(np.int32)
+
+
+class IntegerMatmul:
+    """(codes - zero_point) @ w_q in int32: onnxruntime MatMulInteger if exact here, else BLAS."""
+
+    def __init__(self, engine: str = "auto", threads: int | None = None) -> None:
+        if engine not in ("auto", "onnxruntime", "numpy"):
+            raise ValueError(f"engine {engine!r}; expected auto, onnxruntime or numpy")
+        self._session = None
+        self.engine = "numpy"
+        if engine != "numpy":
+            self._session = self._make_session(threads)
+            if engine == "onnxruntime" or self._probe_exact():
+                self.engine = "onnxruntime"
+            else:
+                self._session = None
+
+    @staticmethod
+    def _make_session(threads: int | None):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        if threads:
+            so.intra_op_num_threads = threads
+        return ort.InferenceSession(matmul_integer_model(), so, providers=["CPUExecutionProvider"])
+
+    def _run(self, a: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
+        return self._session.run(None, {"A": a, "B": b,
+                                        "a_zero_point": np.array(zero_point, np.uint8)})[0]
+
+    def _probe_exact(self) -> bool:
+        """Extreme codes (0 and 255 against -127 and 127) must give the exact product."""
+        rng = np.random.default_rng(0)
+        a = rng.choice(np.array([0, 1, 254, 255], np.uint8), size=(64, 160))
+        b = rng.choice(np.array([-127, -126, 126, 127], np.int8), size=(160, 48))
+        for zp in (0, SYMMETRIC_ZERO_POINT):
+            if not np.array_equal(self._run(a, b, zp), matmul_reference(a, b, zp)):
+                return False
+        return True
+
+    def __call__(self, a_codes: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
+        """a_codes uint8 [M, K], b int8 [K, N] -> int32 [M, N]."""
+        if a_codes.shape[0] == 0:
+            return np.zeros((0, b.shape[1]), np.int32)
+        if self._session is None:
+            return matmul_reference(a_codes, b, zero_point)
+        return self._run(np.ascontiguousarray(a_codes), b, zero_point)
+
+
+_ENGINE: IntegerMatmul | None = None
+_ENGINE_LOCK = threading.Lock()
+
+
+def integer_matmul() -> IntegerMatmul:
+    """The process-wide integer product (created, and probed, at first use)."""
+    global _ENGINE
+    with _ENGINE_LOCK:
+        if _ENGINE is None:
+            _ENGINE = IntegerMatmul()
+        return _ENGINE
+
+
+# --------------------------------------------------------------------------------------------
+# int8 layers
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Int8SplineWeights:
+    """One int8 spline convolution (the int8 counterpart of gnn.SplineWeights).
+
+    root_q [C_in, C_out], table_q: mode "lut" [(2r+1)^2, C_in, C_out], mode "kernel"
+    [K*K, C_in, C_out] (int8); root_scale, table_scale [C_out] or [1]; bias [C_out] float32.
+    """
+
+    root_q: np.ndarray
+    root_scale: np.ndarray
+    bias: np.ndarray
+    mode: str
+    table_q: np.ndarray
+    table_scale: np.ndarray
+    radius: int
+    max_offset: float
+    kernel_size: int
+    act: ActQuant
+
+    def __post_init__(self) -> None:
+        c_in, c_out = self.root_q.shape
+        if self.mode == "kernel":  # root and the K*K kernels in one integer product
+            kk = self.table_q.shape[0]
+            fused = np.concatenate(
+                [self.root_q, self.table_q.transpose(1, 0, 2).reshape(c_in, kk * c_out)], axis=1)
+            deq = np.concatenate([np.broadcast_to(self.root_scale, (c_out,)),
+                                  np.tile(np.broadcast_to(self.table_scale, (c_out,)), kk)])
+            object.__setattr__(self, "_fused", np.ascontiguousarray(fused, dtype=np.int8))
+            object.__setattr__(self, "_fused_scale",
+                               (deq * np.float32(self.act.scale)).astype(np.float32))
+        else:
+            object.__setattr__(self, "_tables", [np.ascontiguousarray(t) for t in self.table_q])
+
+    @property
+    def c_out(self) -> int:
+        return int(self.root_q.shape[1])
+
+    def apply(self, x: np.ndarray, pos: np.ndarray, src: np.ndarray, dst: np.ndarray,
+              width: int, height: int) -> np.ndarray:
+        """S(x) for x [N, C_in] float32 on edges src -> dst; returns [N, C_out] float32."""
+        mm = integer_matmul()
+        q = self.act.codes(x)
+        zp = self.act.code_zero_point
+        s_x = np.float32(self.act.scale)
+        n, c_out = x.shape[0], self.c_out
+        if self.mode == "kernel":
+            y = mm(q, self._fused, zp).astype(np.float32) * self._fused_scale
+            out = y[:, :c_out] + self.bias
+            if src.shape[0] == 0:
+                return out.astype(np.float32)
+            kk = self.table_q.shape[0]
+            dx = pos[src, 0] - pos[dst, 0]
+            dy = pos[src, 1] - pos[dst, 1]
+            index, weight = spline_basis(edge_attributes(dx, dy, width, height, self.max_offset),
+                                         self.kernel_size)
+            z = np.ascontiguousarray(y[:, c_out:]).reshape(n * kk, c_out)
+            msgs = np.einsum("ek,eko->eo", weight.astype(np.float32), z[src[:, None] * kk + index])
+            agg = np.zeros((n, c_out), dtype=np.float32)
+            np.add.at(agg, dst, msgs.astype(np.float32))
+            return out + agg
+        out = mm(q, self.root_q, zp).astype(np.float32) * (s_x * self.root_scale) + self.bias
+        if src.shape[0] == 0:
+            return out.astype(np.float32)
+        dx = pos[src, 0] - pos[dst, 0]
+        dy = pos[src, 1] - pos[dst, 1]
+        rows = lut_index(dx, dy, self.radius)
+        order = np.argsort(rows, kind="stable")
+        rows_sorted = rows[order]
+        bounds = np.flatnonzero(np.diff(rows_sorted)) + 1
+        starts = np.concatenate([[0], bounds])
+        ends = np.concatenate([bounds, [rows_sorted.shape[0]]])
+        q_src = q[src[order]]
+        msgs = np.empty((src.shape[0], c_out), dtype=np.int32)
+        for s, e in zip(starts, ends, strict=True):
+            msgs[s:e] = mm(q_src[s:e], self._tables[rows_sorted[s]], zp)
+        agg = np.zeros((n, c_out), dtype=np.int32)
+        np.add.at(agg, dst[order], msgs)  # int32: exact in any order
+        return (out + agg.astype(np.float32) * (s_x * self.table_scale)).astype(np.float32)
+
+
+class Int8Linear:
+    """x @ W with int8 x and W (int32 accumulation), dequantised; used as ``xin @ skip``.
+
+    ``ndarray @ Int8Linear`` calls ``__rmatmul__`` (``__array_ufunc__ = None`` makes numpy
+    defer), so gnn.GraphNetwork.run's ``xin @ st.skip_weight`` needs no change.
+    weight_q int8 [C_in, C_out], weight_scale [C_out] or [1].
+    """
+
+    __array_ufunc__ = None
+
+    def __init__(self, weight_q: np.ndarray, weight_scale: np.ndarray, act: ActQuant) -> None:
+        self.weight_q = np.ascontiguousarray(weight_q, dtype=np.int8)
+        self.weight_scale = np.asarray(weight_scale, dtype=np.float32)
+        self.act = act
+        self._scale = (self.weight_scale * np.float32(act.scale)).astype(np.float32)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.weight_q.shape)  # type: ignore[return-value]
+
+    def __rmatmul__(self, x: np.ndarray) -> np.ndarray:
+        y = integer_matmul()(self.act.codes(x), self.weight_q, self.act.code_zero_point)
+        return y.astype(np.float32) * self._scale
+
+
+# --------------------------------------------------------------------------------------------
+# reading int8 layers from graph.npz (called by gnn.GraphNetwork.from_arrays)
+# --------------------------------------------------------------------------------------------
+
+
+def is_int8(layer: Mapping, part: str) -> bool:
+    """True when the manifest layer entry marks ``part`` (conv_a, conv_b, skip) as int8."""
+    return (layer.get("precision") or {}).get(part) == "int8"
+
+
+def act_quant(layer: Mapping, part: str) -> ActQuant:
+    """The activation quantiser of ``part`` from the layer's ``quant`` entry."""
+    q = layer["quant"][part]
+    return ActQuant(float(q["act_scale"]), int(q["act_zero_point"]), str(q["act_dtype"]))
+
+
+def spline_weights(arrays: Mapping[str, np.ndarray], layer: Mapping, part: str,
+                   kernel_size: int) -> Int8SplineWeights:
+    """Int8SplineWeights of ``{name}.{part}`` from graph.npz arrays (docs/quantize.md)."""
+    name, mode = layer["name"], layer["mode"]
+    key = f"{name}.{part}"
+    table = arrays[f"{key}.{'lut_q' if mode == 'lut' else 'kernel_q'}"]
+    if mode == "lut":
+        table = table.reshape(-1, table.shape[-2], table.shape[-1])
+    return Int8SplineWeights(
+        root_q=arrays[f"{key}.root_q"], root_scale=arrays[f"{key}.root_scale"],
+        bias=arrays[f"{key}.bias"].astype(np.float32), mode=mode, table_q=table,
+        table_scale=arrays[f"{key}.table_scale"], radius=int(layer["lut_radius"]),
+        max_offset=float(layer["max_offset"]), kernel_size=int(kernel_size),
+        act=act_quant(layer, part))
+
+
+def linear(arrays: Mapping[str, np.ndarray], layer: Mapping, part: str = "skip") -> Int8Linear:
+    """Int8Linear of ``{name}.{part}`` (``weight_q``, ``weight_scale``) from graph.npz arrays."""
+    key = f"{layer['name']}.{part}"
+    return Int8Linear(arrays[f"{key}.weight_q"], arrays[f"{key}.weight_scale"],
+                      act_quant(layer, part))
