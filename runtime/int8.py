@@ -14,6 +14,8 @@ A product x W is computed as ``s_x s_w[c] * sum_k (q_k - z) W_q[k, c]`` with the
 Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/gnn.py), int8:
 - mode "lut":    per edge m_e = (q_src - z) LUT_q[row_e] (int32), summed over the edges into
                  each node in int32 (exact, order-free), dequantised once: s_x s_lut[c] sum_e m_e.
+                 Edges are grouped by LUT row: one uint8 x int8 product per row with at least
+                 MIN_GEMM_EDGES edges, a direct int32 loop for the rows with fewer.
 - mode "kernel": z = (q - z) [R | K_0 | ... | K_24] in one int32 product, dequantised, then the
                  four basis weights per edge (float32) and the edge sum (float32).
 The root term is dequantised with its own scales; the bias stays float32.
@@ -30,9 +32,10 @@ import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+from eventad.runtime.spline import edge_attributes, spline_basis
 
 PARTS = ("conv_a", "conv_b", "skip")
 ACT_DTYPES = ("int8", "uint8")
@@ -216,13 +219,23 @@ _ENGINE: IntegerMatmul | None = None
 _ENGINE_LOCK = threading.Lock()
 
 
+_ENGINE_THREADS: int | None = None
+
+
 def integer_matmul() -> IntegerMatmul:
     """The process-wide integer product (created, and probed, at first use)."""
     global _ENGINE
     with _ENGINE_LOCK:
         if _ENGINE is None:
-            _ENGINE = IntegerMatmul()
+            _ENGINE = IntegerMatmul(threads=_ENGINE_THREADS)
         return _ENGINE
+
+
+def set_integer_matmul_threads(threads: int | None) -> None:
+    """onnxruntime intra-op threads of the process-wide integer product (None: its default)."""
+    global _ENGINE, _ENGINE_THREADS
+    with _ENGINE_LOCK:
+        _ENGINE_THREADS, _ENGINE = threads, None
 
 
 # --------------------------------------------------------------------------------------------
@@ -276,38 +289,187 @@ class Int8SplineWeights:
         s_x = np.float32(self.act.scale)
         n, c_out = x.shape[0], self.c_out
         if self.mode == "kernel":
-            y = mm(q, self._fused, zp).astype(np.float32) * self._fused_scale
-            out = y[:, :c_out] + self.bias
+            y = mm(q, self._fused, zp)
+            out = y[:, :c_out].astype(np.float32) * self._fused_scale[:c_out] + self.bias
             if src.shape[0] == 0:
                 return out.astype(np.float32)
+            index, weight = _edge_basis(pos, src, dst, width, height, self.max_offset,
+                                        self.kernel_size)
             kk = self.table_q.shape[0]
-            dx = pos[src, 0] - pos[dst, 0]
-            dy = pos[src, 1] - pos[dst, 1]
-            index, weight = spline_basis(edge_attributes(dx, dy, width, height, self.max_offset),
-                                         self.kernel_size)
             z = np.ascontiguousarray(y[:, c_out:]).reshape(n * kk, c_out)
-            msgs = np.einsum("ek,eko->eo", weight.astype(np.float32), z[src[:, None] * kk + index])
             agg = np.zeros((n, c_out), dtype=np.float32)
-            np.add.at(agg, dst, msgs.astype(np.float32))
-            return out + agg
+            _kernel_messages(z, src, dst, index, weight, kk, agg)
+            return (out + agg * (s_x * self.table_scale)).astype(np.float32)
         out = mm(q, self.root_q, zp).astype(np.float32) * (s_x * self.root_scale) + self.bias
         if src.shape[0] == 0:
             return out.astype(np.float32)
+        g = _lut_groups(pos, src, dst, self.radius)
+        agg = np.zeros((n, c_out), dtype=np.int32)
+        for r in g.big_rows:  # one int8 product per LUT row
+            s, e = g.starts[r], g.starts[r + 1]
+            y = mm(_gather_rows(q, g.src_sorted[s:e]), self._tables[r], zp)
+            _scatter_add(agg, g.dst_sorted[s:e], y)
+        if g.small_rows.size:  # rows with few edges: a direct int32 loop beats a call
+            _lut_rows_int32(q, np.int32(zp), g.src_sorted, g.dst_sorted, g.starts, g.small_rows,
+                            self.table_q, agg)
+        return (out + agg.astype(np.float32) * (s_x * self.table_scale)).astype(np.float32)
+
+
+# ---- per-graph edge terms, shared by the two convs of a stage -----------------------------
+
+
+MIN_GEMM_EDGES = 128  # a LUT row with fewer edges is done by `_lut_rows_int32`
+
+
+@dataclass(frozen=True, eq=False)
+class _LutGroups:
+    """Edges grouped by LUT row: ``src_sorted``/``dst_sorted`` in row order, row r's edges at
+    ``starts[r] .. starts[r + 1] - 1``; non-empty rows with >= MIN_GEMM_EDGES edges in
+    ``big_rows``, the others in ``small_rows``."""
+
+    src_sorted: np.ndarray
+    dst_sorted: np.ndarray
+    starts: np.ndarray
+    big_rows: np.ndarray
+    small_rows: np.ndarray
+
+
+class _EdgeCache:
+    """The last graph's edge terms, keyed by the identity of (pos, src, dst) and parameters.
+
+    Holding references to the arrays keeps their ids from being reused while cached.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._arrays: tuple = ()
+        self._value = None
+        self._lock = threading.Lock()
+
+    def get(self, pos, src, dst, params: tuple, compute):
+        with self._lock:
+            if (self._key == params and len(self._arrays) == 3
+                    and all(a is b for a, b in zip(self._arrays, (pos, src, dst), strict=True))):
+                return self._value
+        value = compute()
+        with self._lock:
+            self._key, self._arrays, self._value = params, (pos, src, dst), value
+        return value
+
+
+    def clear(self) -> None:
+        with self._lock:
+            self._key, self._arrays, self._value = None, (), None
+
+
+_LUT_CACHE = _EdgeCache()
+_BASIS_CACHE = _EdgeCache()
+
+
+def clear_edge_caches() -> None:
+    """Forget the cached edge terms (benchmarks: make the next conv pay for them)."""
+    _LUT_CACHE.clear()
+    _BASIS_CACHE.clear()
+
+
+def _lut_groups(pos: np.ndarray, src: np.ndarray, dst: np.ndarray, radius: int) -> _LutGroups:
+    def compute() -> _LutGroups:
+        src_sorted, dst_sorted, starts = _group_edges(
+            np.ascontiguousarray(pos, dtype=np.int64), src.astype(np.int64, copy=False),
+            dst.astype(np.int64, copy=False), int(radius))
+        counts = np.diff(starts)
+        return _LutGroups(src_sorted, dst_sorted, starts,
+                          np.flatnonzero(counts >= MIN_GEMM_EDGES),
+                          np.flatnonzero((counts > 0) & (counts < MIN_GEMM_EDGES)))
+
+    return _LUT_CACHE.get(pos, src, dst, ("lut", radius), compute)
+
+
+def _edge_basis(pos, src, dst, width: int, height: int, max_offset: float, kernel_size: int):
+    def compute():
         dx = pos[src, 0] - pos[dst, 0]
         dy = pos[src, 1] - pos[dst, 1]
-        rows = lut_index(dx, dy, self.radius)
-        order = np.argsort(rows, kind="stable")
-        rows_sorted = rows[order]
-        bounds = np.flatnonzero(np.diff(rows_sorted)) + 1
-        starts = np.concatenate([[0], bounds])
-        ends = np.concatenate([bounds, [rows_sorted.shape[0]]])
-        q_src = q[src[order]]
-        msgs = np.empty((src.shape[0], c_out), dtype=np.int32)
-        for s, e in zip(starts, ends, strict=True):
-            msgs[s:e] = mm(q_src[s:e], self._tables[rows_sorted[s]], zp)
-        agg = np.zeros((n, c_out), dtype=np.int32)
-        np.add.at(agg, dst[order], msgs)  # int32: exact in any order
-        return (out + agg.astype(np.float32) * (s_x * self.table_scale)).astype(np.float32)
+        index, weight = spline_basis(edge_attributes(dx, dy, width, height, max_offset),
+                                     kernel_size)
+        return np.ascontiguousarray(index), weight.astype(np.float32)
+
+    return _BASIS_CACHE.get(pos, src, dst, ("kernel", width, height, max_offset, kernel_size),
+                            compute)
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_edges(pos, src, dst, radius):  # pragma: no cover - compiled
+    """Edges sorted (stably) by LUT row = `spline.lut_index` of (pos[src] - pos[dst]).
+
+    Returns (src_sorted, dst_sorted, starts [(2r+1)^2 + 1]): a counting sort, O(E).
+    """
+    side = 2 * radius + 1
+    n_edges = src.shape[0]
+    rows = np.empty(n_edges, np.int64)
+    starts = np.zeros(side * side + 1, np.int64)
+    for e in range(n_edges):
+        dx = min(max(pos[src[e], 0] - pos[dst[e], 0], -radius), radius) + radius
+        dy = min(max(pos[src[e], 1] - pos[dst[e], 1], -radius), radius) + radius
+        rows[e] = dx * side + dy
+        starts[rows[e] + 1] += 1
+    for k in range(side * side):
+        starts[k + 1] += starts[k]
+    fill = starts[:-1].copy()
+    src_sorted = np.empty(n_edges, np.int64)
+    dst_sorted = np.empty(n_edges, np.int64)
+    for e in range(n_edges):
+        i = fill[rows[e]]
+        src_sorted[i] = src[e]
+        dst_sorted[i] = dst[e]
+        fill[rows[e]] += 1
+    return src_sorted, dst_sorted, starts
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_rows(q, index):  # pragma: no cover - compiled
+    """q[index] for a 2-D uint8 array (row copies; faster than numpy's fancy indexing)."""
+    out = np.empty((index.shape[0], q.shape[1]), q.dtype)
+    for i in range(index.shape[0]):
+        out[i, :] = q[index[i], :]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_add(agg, dst, msgs):  # pragma: no cover - compiled
+    """agg[dst[e]] += msgs[e] (int32: exact in any order)."""
+    for e in range(dst.shape[0]):
+        d = dst[e]
+        for o in range(msgs.shape[1]):
+            agg[d, o] += msgs[e, o]
+
+
+@numba.njit(cache=True, nogil=True)
+def _lut_rows_int32(q, zp, src, dst, starts, rows, table, agg):  # pragma: no cover - compiled
+    """agg[dst_e] += (q[src_e] - zp) @ table[r] in int32, for the edges of the LUT rows ``rows``."""
+    c_in = q.shape[1]
+    c_out = table.shape[2]
+    for r in rows:
+        for e in range(starts[r], starts[r + 1]):
+            s, d = src[e], dst[e]
+            for c in range(c_in):
+                v = np.int32(q[s, c]) - zp
+                if v != 0:
+                    for o in range(c_out):
+                        agg[d, o] += v * np.int32(table[r, c, o])
+
+
+@numba.njit(cache=True, nogil=True)
+def _kernel_messages(z, src, dst, index, weight, kk, agg):  # pragma: no cover - compiled
+    """agg[dst_e] += sum_j weight[e, j] z[src_e kk + index[e, j]] (z int32, agg float32)."""
+    for e in range(src.shape[0]):
+        base = src[e] * kk
+        d = dst[e]
+        for j in range(index.shape[1]):
+            w = weight[e, j]
+            if w != 0.0:
+                row = base + index[e, j]
+                for o in range(z.shape[1]):
+                    agg[d, o] += w * np.float32(z[row, o])
 
 
 class Int8Linear:

@@ -1,0 +1,202 @@
+"""Int8 graph layers in the runtime (runtime/int8.py): integer products, quantisers, layers."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+
+from eventad.export.exporter import synthetic_window
+from eventad.quantize.graph_int8 import graph_layer_names, observed_network, quantize_graph
+from eventad.runtime import int8
+from eventad.runtime.bundle import load_bundle
+from eventad.runtime.gnn import GraphNetwork, SplineWeights, spline_conv
+
+
+def _fmaps(cfg, rng):
+    """Fusion maps of the right channel counts (the graph only samples them)."""
+    w = cfg.graph.widths
+    sizes = [(64, 80), (32, 40), (16, 20), (8, 10), (4, 5)]
+    return [rng.standard_normal((w[i + 1], *sizes[i])).astype(np.float32) for i in range(5)]
+
+
+# ---- integer product ---------------------------------------------------------------------
+
+
+def test_matmul_model_is_valid_onnx():
+    model = onnx.load_model_from_string(int8.matmul_integer_model())
+    onnx.checker.check_model(model, full_check=True)
+    node = model.graph.node[0]
+    assert node.op_type == "MatMulInteger"
+    assert [i.type.tensor_type.elem_type for i in model.graph.input] == [
+        onnx.TensorProto.UINT8, onnx.TensorProto.INT8, onnx.TensorProto.UINT8]
+    assert model.graph.output[0].type.tensor_type.elem_type == onnx.TensorProto.INT32
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "numpy"])
+@pytest.mark.parametrize("zp", [0, 128, 37])
+def test_integer_matmul_is_exact(engine, zp):
+    rng = np.random.default_rng(zp)
+    a = rng.integers(0, 256, (57, 130)).astype(np.uint8)
+    b = rng.integers(-127, 128, (130, 45)).astype(np.int8)
+    ref = (a.astype(np.int64) - zp) @ b.astype(np.int64)
+    got = int8.IntegerMatmul(engine)(a, b, zp)
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, ref)
+    assert int8.IntegerMatmul(engine)(a[:0], b, zp).shape == (0, 45)
+
+
+def test_process_engine_is_probed_exact():
+    eng = int8.integer_matmul()
+    assert eng.engine in ("onnxruntime", "numpy")
+    a = np.array([[255, 0, 255]], np.uint8)
+    b = np.array([[127], [-127], [127]], np.int8)
+    assert int(eng(a, b, 128)[0, 0]) == 127 * 127 + 128 * 127 + 127 * 127
+
+
+# ---- quantisers --------------------------------------------------------------------------
+
+
+def test_act_quant_symmetric_round_trip_and_saturation():
+    q = int8.ActQuant(0.05, 0, "int8")
+    x = np.linspace(-6.35, 6.35, 1001).astype(np.float32)
+    back = q.dequantize(q.codes(x))
+    assert np.max(np.abs(back - x)) <= 0.025 + 1e-6
+    assert q.code_zero_point == 128
+    sat = q.dequantize(q.codes(np.array([100.0, -100.0], np.float32)))
+    np.testing.assert_allclose(sat, [6.35, -6.35], rtol=1e-6)
+    assert q.codes(np.zeros(3))[0] == 128  # the int8 value 0
+
+
+def test_act_quant_asymmetric():
+    q = int8.ActQuant(0.1, 20, "uint8")
+    x = np.array([-2.0, 0.0, 23.5, 30.0], np.float32)
+    np.testing.assert_allclose(q.dequantize(q.codes(x)), [-2.0, 0.0, 23.5, 23.5], atol=1e-6)
+    with pytest.raises(ValueError):
+        int8.ActQuant(0.1, 3, "int8")
+    with pytest.raises(ValueError):
+        int8.ActQuant(0.0, 0, "int8")
+
+
+@pytest.mark.parametrize("per_channel", [True, False])
+def test_quantize_weight_error_bound(per_channel):
+    rng = np.random.default_rng(3)
+    w = rng.standard_normal((5, 7, 6)).astype(np.float32) * np.array([1, 10, 0.1, 3, 0, 2])
+    wq, s = int8.quantize_weight(w, per_channel)
+    assert wq.dtype == np.int8 and s.shape == ((6,) if per_channel else (1,))
+    err = np.abs(wq.astype(np.float32) * s - w)
+    assert np.all(err <= s / 2 + 1e-7)
+    assert np.abs(wq).max() == 127
+    if per_channel:
+        assert np.all(wq[..., 4] == 0)  # the all-zero channel stays zero
+
+
+# ---- layers ------------------------------------------------------------------------------
+
+
+def _dequantized_reference(w: int8.Int8SplineWeights) -> SplineWeights:
+    """The float layer whose weights are the int8 layer's dequantised weights."""
+    return SplineWeights(w.root_q.astype(np.float32) * w.root_scale, w.bias, w.mode,
+                         w.table_q.astype(np.float32) * w.table_scale, w.radius, w.max_offset,
+                         w.kernel_size)
+
+
+@pytest.mark.parametrize("stage", [0, 2])  # conv1: mode lut; layer3: mode kernel
+@pytest.mark.parametrize("dtype", ["int8", "uint8"])
+def test_int8_spline_conv_equals_float_on_dequantised_operands(tiny_bundle, stage, dtype):
+    """int8 x int8 with int32 sums == float conv of the dequantised x and weights."""
+    b = load_bundle(tiny_bundle)
+    net = b.graph_network()
+    cfg = b.config
+    st = net.stages[stage]
+    fw = st.conv_a
+    rng = np.random.default_rng(stage)
+    n, c_in = 300, fw.root.shape[0]
+    x = (rng.standard_normal((n, c_in)) * 2).astype(np.float32)
+    pos = rng.integers(0, [cfg.sensor.width, cfg.sensor.height], (n, 2))
+    e = 2000
+    dst = rng.integers(0, n, e)
+    src = np.clip(dst + rng.integers(-20, 20, e), 0, n - 1)
+    rq, rs = int8.quantize_weight(fw.root)
+    tq, ts = int8.quantize_weight(fw.table)
+    act = (int8.ActQuant(float(np.abs(x).max()) / 127, 0, "int8") if dtype == "int8" else
+           int8.ActQuant(float(np.ptp(x)) / 255, int(np.rint(-x.min() / (np.ptp(x) / 255))),
+                         "uint8"))
+    w8 = int8.Int8SplineWeights(rq, rs, fw.bias, fw.mode, tq, ts, fw.radius, fw.max_offset,
+                                fw.kernel_size, act)
+    got = spline_conv(x, pos, src, dst, w8, cfg.sensor.width, cfg.sensor.height)  # dispatch
+    ref = spline_conv(act.dequantize(act.codes(x)), pos, src, dst, _dequantized_reference(w8),
+                      cfg.sensor.width, cfg.sensor.height)
+    assert got.dtype == np.float32 and got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4 * float(np.abs(ref).max()))
+    plain = spline_conv(x, pos, src, dst, fw, cfg.sensor.width, cfg.sensor.height)
+    assert not np.allclose(got, plain, atol=1e-6)  # it really is quantised
+
+
+def test_int8_linear_is_used_by_matmul_operator():
+    rng = np.random.default_rng(5)
+    w = rng.standard_normal((12, 9)).astype(np.float32)
+    x = rng.uniform(-1, 1, (40, 12)).astype(np.float32)
+    wq, ws = int8.quantize_weight(w)
+    act = int8.ActQuant(1 / 127, 0, "int8")
+    lin = int8.Int8Linear(wq, ws, act)
+    got = x @ lin
+    ref = act.dequantize(act.codes(x)) @ (wq.astype(np.float32) * ws)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def _ranges(net, events, maps):
+    obs_net, observers = observed_network(net)
+    obs_net.run(events, maps)
+    return {k: o.value_range("minmax", True) for k, o in observers.items()}
+
+
+def test_int8_network_from_arrays(tiny_bundle):
+    """The runtime builds int8 stages from int8 arrays; all-float equals fp32 bit for bit."""
+    b = load_bundle(tiny_bundle)
+    cfg = b.config
+    arrays, meta = b.graph_arrays(), b.manifest["graph"]
+    net = GraphNetwork.from_arrays(arrays, meta)
+    rng = np.random.default_rng(0)
+    events = synthetic_window(cfg, seed=3, n=3000)
+    maps = _fmaps(cfg, rng)
+    ranges = _ranges(net, events, maps)
+    q_arrays, q_meta = quantize_graph(arrays, meta, ranges)
+    assert q_meta["precision"] == "int8"
+    assert q_arrays["conv1.conv_a.lut_q"].dtype == np.int8
+    assert "conv1.conv_a.lut" not in q_arrays and "layer2.conv_a.kernel" not in q_arrays
+    net8 = GraphNetwork.from_arrays(q_arrays, q_meta)
+    assert isinstance(net8.stages[0].conv_a, int8.Int8SplineWeights)
+    assert isinstance(net8.stages[0].skip_weight, int8.Int8Linear)
+    ref, got = net.run(events, maps), net8.run(events, maps)
+    for a, c in ((ref.scale2.feats, got.scale2.feats), (ref.det[0], got.det[0])):
+        cos = float(np.sum(a * c) / (np.linalg.norm(a) * np.linalg.norm(c)))
+        assert cos > 0.995
+    f_arrays, f_meta = quantize_graph(arrays, meta, ranges, float_layers=graph_layer_names(meta))
+    assert f_meta["precision"] == "fp32"
+    same = GraphNetwork.from_arrays(f_arrays, f_meta).run(events, maps)
+    np.testing.assert_array_equal(same.scale2.feats, ref.scale2.feats)
+
+
+def test_edge_cache_follows_the_graph(tiny_bundle):
+    """Alternating graphs through one int8 LUT layer: each result equals a fresh computation."""
+    b = load_bundle(tiny_bundle)
+    fw = b.graph_network().stages[0].conv_a
+    rng = np.random.default_rng(9)
+    rq, rs = int8.quantize_weight(fw.root)
+    tq, ts = int8.quantize_weight(fw.table)
+    w8 = int8.Int8SplineWeights(rq, rs, fw.bias, "lut", tq, ts, fw.radius, fw.max_offset,
+                                fw.kernel_size, int8.ActQuant(0.02, 0, "int8"))
+    graphs = []
+    for _ in range(2):
+        pos = rng.integers(0, 60, (200, 2))
+        dst = rng.integers(0, 200, 1500)
+        graphs.append((pos, rng.integers(0, 200, 1500), dst))
+    x = rng.uniform(-1, 1, (200, fw.root.shape[0])).astype(np.float32)
+    fresh = []
+    for pos, src, dst in graphs:
+        int8.clear_edge_caches()
+        fresh.append(w8.apply(x, pos, src, dst, 320, 240))
+    assert not np.allclose(fresh[0], fresh[1])
+    for k in (0, 1, 0, 1):
+        np.testing.assert_array_equal(w8.apply(x, *graphs[k], 320, 240), fresh[k])
