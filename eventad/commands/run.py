@@ -13,9 +13,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="a clip folder (eventad simulate) or an events .npz/.npy file")
     p.add_argument("--frames", help="with an events file: image folder with timestamps.txt (us)")
     p.add_argument("--boxes", help="with an events file: DSEC-layout tracks.npy")
-    p.add_argument("--fps", type=float, default=20.0, help="window rate without frames (default 20)")
+    p.add_argument("--fps", type=float, default=20.0,
+                   help="window rate without frames (default 20)")
     p.add_argument("--out", help="scores JSONL path (default: none)")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = default)")
+    a = p.add_argument_group("asynchronous mode (docs/async.md)")
+    a.add_argument("--mode", choices=("batch", "async"), default="batch",
+                   help="batch: one graph per frame (default); async: event-by-event updates")
+    a.add_argument("--micro-batch-ms", type=float, default=5.0,
+                   help="async: events per graph update, by duration (default 5)")
+    a.add_argument("--micro-batch-events", type=int, default=0,
+                   help="async: also cap events per graph update (0 = by duration only)")
+    a.add_argument("--head-rate-ms", type=float, default=5.0,
+                   help="async: anomaly head between frames every this many ms "
+                        "(0 = at frames only; default 5)")
+    a.add_argument("--max-speed", action="store_true",
+                   help="async: process as fast as possible instead of at the events' timestamps")
+    a.add_argument("--speed", type=float, default=1.0,
+                   help="async: stream seconds per wall second when paced (default 1)")
+    a.add_argument("--overload", choices=("drop-oldest", "subsample", "block"),
+                   default="drop-oldest", help="async: policy when processing falls behind")
+    a.add_argument("--max-lag-ms", type=float, default=50.0,
+                   help="async: lag that triggers the overload policy (default 50)")
+    a.add_argument("--queue-events", type=int, default=200_000,
+                   help="async: bounded input queue, events (default 200000)")
+    a.add_argument("--frame-policy", choices=("insertion", "refresh"), default="insertion",
+                   help="async: image features sampled at insertion (default) or "
+                        "refreshed at every frame")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -33,6 +57,8 @@ def run(args: argparse.Namespace) -> dict:
         if not args.json:
             print(f"\rframe {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
+    if args.mode == "async":
+        return _run_async(args, bundle, cfg, clip, backend)
     result = run_clip(clip, backend, cfg, progress=progress)
     if args.out:
         result.write_jsonl(args.out)
@@ -42,7 +68,54 @@ def run(args: argparse.Namespace) -> dict:
     return summary
 
 
+def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
+    import json
+
+    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.errors import InputError
+    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+
+    if args.micro_batch_ms <= 0:
+        raise InputError("--micro-batch-ms", "", expected="> 0", got=args.micro_batch_ms)
+    if args.head_rate_ms < 0:
+        raise InputError("--head-rate-ms", "", expected=">= 0", got=args.head_rate_ms)
+    opts = RealtimeOptions(micro_batch_us=max(1, int(round(args.micro_batch_ms * 1000))),
+                           micro_batch_events=args.micro_batch_events,
+                           head_rate_ms=args.head_rate_ms or None, max_speed=args.max_speed,
+                           speed=args.speed, queue_events=args.queue_events,
+                           max_lag_ms=args.max_lag_ms, overload=args.overload)
+    res = run_clip_async(clip, backend, cfg, opts, frame_policy=args.frame_policy)
+    if args.out:
+        with atomic_path(args.out) as tmp, open(tmp, "w") as fh:
+            for row in res.rows:
+                fh.write(json.dumps(row) + "\n")
+    summary = res.summary()
+    summary.update(mode="async", bundle=str(args.bundle), config=cfg.name, scores=args.out,
+                   max_score=max((r["score"] for r in res.rows), default=None),
+                   micro_batch_ms=args.micro_batch_ms, head_rate_ms=args.head_rate_ms,
+                   overload=args.overload, max_speed=args.max_speed,
+                   frame_policy=args.frame_policy)
+    return summary
+
+
+def _format_async(s: dict) -> str:
+    lines = [f"async: {s['events_processed']} of {s['events_in']} events processed "
+             f"({s['events_dropped']} dropped: {s['dropped']}) in {s['wall_s']:.2f} s, "
+             f"{s['events_per_s'] / 1e3:.1f} k events/s",
+             f"{s['frames']} frames ({s['frames_skipped']} skipped), {s['head_evaluations']} head "
+             f"evaluations ({s['head_inter']} between frames), {s['objects']} object scores",
+             f"update latency p50 {s['update_latency_ms']['p50']:.2f} ms p99 "
+             f"{s['update_latency_ms']['p99']:.2f} ms; lag p99 {s['lag_ms']['p99']:.1f} ms max "
+             f"{s['lag_ms']['max']:.1f} ms; {s['macs_per_event']:.0f} MACs/event; state peak "
+             f"{s['peak_state_mb']:.1f} MB"]
+    if s.get("scores"):
+        lines.append(f"scores: {s['scores']}")
+    return "\n".join(lines)
+
+
 def format_human(s: dict) -> str:
+    if s.get("mode") == "async":
+        return _format_async(s)
     lines = [f"{s['frames']} frames, {s['objects']} object scores, {s['events']} events in "
              f"{s['wall_s']:.2f} s: {s['frames_per_s']:.1f} frames/s, "
              f"{s['events_per_s'] / 1e3:.1f} k events/s"]

@@ -1,0 +1,820 @@
+"""The graph branch, updated per micro-batch of events at a cost proportional to what changed.
+
+State is explicit and per layer (DAGr's asynchronous mode, shared/reference/model.md):
+
+* stage 0 (``conv1``) lives on the events of the window (rows of the graph's RowStore):
+  ``xin`` (polarity, image feature, position), ``h = relu(S_a(xin))``, ``out`` and the image
+  feature of the next map ``img``; a new event only adds rows (its in-edges come from older
+  events), expiry removes rows and the in-edges they fed;
+* stages 1..4 live on voxels (dense arrays indexed by voxel id, ``alive`` marks non-empty ones):
+  pooled input ``x``, position ``pos`` (floor of the members' mean), ``xin``, ``h``, ``out``,
+  the pooled image stamp, and the level's edges (unique voxel pairs; stage 1 keeps a count of
+  the stage-0 edges behind each pair).
+
+Update rule of one stage with inputs changed on rows X, positions changed on P and in-edge sets
+changed on E (both the edge's existence and its attribute count):
+    rows of S_a to recompute  R_a = X | P | E | out(X | P)
+    rows of S_b to recompute  R_b = H | P | X | E | out(H | P),  H = rows of R_a whose h changed
+and only the rows of R_b whose output changed are handed to the pooling. A recomputed row is
+computed from scratch from its (cached) neighbours, exactly as the batch does; a row whose
+inputs did not change is never touched. Pooling recomputes only voxels whose members changed;
+a max-pooled voxel losing (or lowering) a member that does not attain its maximum in any
+channel is updated by ``max(old, new members)`` without visiting the other members.
+
+Image features (policy ``insertion``, DAGr's asynchronous mode): an event samples the fusion
+maps of the latest frame when it is inserted (its *stamp*); a pooled node uses the frame of its
+newest member (the maximum stamp of its members). When a frame arrives nothing is recomputed;
+with one frame in the window this is exactly the batch runtime. Policy ``refresh`` re-stamps
+every live event with the new frame (a from-scratch recompute per frame), which is exactly
+``GraphNetwork.run`` with the latest maps at every instant. docs/async.md discusses both.
+
+Spline convolutions run through one kernel (`_csr_messages`): per output row, the root
+product and one C_in x C_out matrix-vector product per in-edge with W(dx, dy) from the LUT (mode
+"lut") or, in mode "kernel", from W(dx, dy) = sum_k B_k W_k computed once per offset and cached.
+
+Work accounting (MACs, one multiply-add = 1): per spline conv, ``root`` = rows x C_in x C_out,
+``msg`` = edges x C_in x C_out (the self edge of stage 0 included), ``lutbuild`` = 4 x C_in x
+C_out per newly cached offset (kernel mode); ``skip`` = rows x C_in x C_out. Zero inputs are
+skipped by the kernel but still counted. Pooling, sampling, bias and ReLU count 0.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from eventad.runtime.errors import InputError
+from eventad.runtime.gnn import GraphNetwork, GraphOutput, GraphState, SplineWeights
+from eventad.runtime.incremental_graph import IncrementalEventGraph
+from eventad.runtime.sampling import bilinear_sample, normalised_positions
+from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+
+FRAME_POLICIES = ("insertion", "refresh")
+NO_FRAME = -1  # stamp of events inserted before any frame: image features are zero
+
+
+@dataclass
+class MacCounter:
+    """Multiply-accumulates by key ``stage.part.kind`` (root, msg, lutbuild) or ``stage.skip``."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, key: str, n: int) -> None:
+        if n:
+            self.counts[key] = self.counts.get(key, 0) + int(n)
+
+    def total(self) -> int:
+        return int(sum(self.counts.values()))
+
+    def per_stage(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for k, v in self.counts.items():
+            s = k.split(".")[0]
+            out[s] = out.get(s, 0) + v
+        return out
+
+    def copy(self) -> MacCounter:
+        return MacCounter(dict(self.counts))
+
+    def minus(self, other: MacCounter) -> MacCounter:
+        keys = set(self.counts) | set(other.counts)
+        return MacCounter({k: self.counts.get(k, 0) - other.counts.get(k, 0) for k in keys
+                           if self.counts.get(k, 0) != other.counts.get(k, 0)})
+
+
+@dataclass
+class UpdateStats:
+    """One micro-batch: sizes, rows recomputed per stage and MACs performed."""
+
+    inserted: int
+    expired: int
+    dropped_late: int
+    rows: dict[str, int]
+    macs: MacCounter
+
+    def as_dict(self) -> dict:
+        return {"inserted": self.inserted, "expired": self.expired,
+                "dropped_late": self.dropped_late, "rows": dict(self.rows),
+                "macs": self.macs.total(), "macs_per_stage": self.macs.per_stage()}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _csr_messages(feats, src, widx, ptr, table, out):  # pragma: no cover - compiled
+    """out[i] += sum over e in [ptr[i], ptr[i+1]) of feats[src[e]] @ table[widx[e]] (float32).
+
+    Zero inputs (ReLU outputs) are skipped; rows are split into chunks run in parallel.
+    """
+    c_in = feats.shape[1]
+    c_out = out.shape[1]
+    n = ptr.shape[0] - 1
+    n_chunks = min(n, 64)
+    for ch in range(n_chunks):
+        acc = np.zeros(c_out, np.float32)
+        for i in range(ch * n // n_chunks, (ch + 1) * n // n_chunks):
+            acc[:] = 0.0
+            for e in range(ptr[i], ptr[i + 1]):
+                s = src[e]
+                w = widx[e]
+                for c in range(c_in):
+                    v = feats[s, c]
+                    if v != 0.0:
+                        for o in range(c_out):
+                            acc[o] += v * table[w, c, o]
+            for o in range(c_out):
+                out[i, o] += acc[o]
+
+
+class _Conv:
+    """One folded spline conv: per-offset weight matrices W(dx, dy) and its MAC key prefix.
+
+    Mode "lut": the bundle's table. Mode "kernel": W(dx, dy) = sum_k B_k(e(dx, dy)) W_k is
+    computed the first time an offset occurs and cached (at most ``cache_bytes``; the cache is
+    cleared when full), so a message costs C_in x C_out as with a LUT.
+    """
+
+    def __init__(self, w: SplineWeights, key: str, width: int, height: int,
+                 cache_bytes: int = 16 << 20) -> None:
+        self.w = w
+        self.key = key
+        self.width = width
+        self.height = height
+        self.c_in, self.c_out = w.root.shape
+        self.kernel = w.mode != "lut"
+        self.side = 2 * w.radius + 1
+        self.bias = np.asarray(w.bias, np.float32)
+        self.seconds = 0.0  # time spent in the kernel (for achieved MAC rates)
+        root = np.asarray(w.root, np.float32)[None]
+        if self.kernel:  # entry 0 is the root weight, then cached offsets
+            self.slot = np.full(self.side * self.side, -1, np.int64)
+            self.cache = np.zeros((16, self.c_in, self.c_out), np.float32)
+            self.cache[0] = root[0]
+            self.n_cached = 1
+            self.max_entries = max(16, cache_bytes // (4 * self.c_in * self.c_out))
+            self.kernel64 = w.table.astype(np.float64)
+        else:  # the bundle's LUT with the root weight appended
+            self.table = np.ascontiguousarray(np.concatenate([w.table, root]), np.float32)
+            self.root_index = self.table.shape[0] - 1
+
+    def nbytes(self) -> int:
+        return int(self.cache.nbytes + self.slot.nbytes) if self.kernel else 0
+
+    def max_nbytes(self) -> int:
+        """Largest ``nbytes`` the offset cache can reach."""
+        if not self.kernel:
+            return 0
+        return int(self.max_entries * self.c_in * self.c_out * 4 + self.slot.nbytes)
+
+    def weights(self, dx: np.ndarray, dy: np.ndarray, macs: MacCounter):
+        """(index [E], table [T, C_in, C_out]) with table[index[e]] = W(dx_e, dy_e)."""
+        key = lut_index(dx, dy, self.w.radius)
+        if not self.kernel:
+            return key, self.table
+        sl = self.slot[key]
+        missing = np.unique(key[sl < 0])
+        if missing.size:
+            if self.n_cached + missing.size > self.max_entries:
+                self.slot[:] = -1
+                self.n_cached = 1
+                missing = np.unique(key)
+            need = self.n_cached + missing.size
+            if need > self.cache.shape[0]:
+                cap = self.cache.shape[0]
+                while cap < need:
+                    cap *= 2
+                cap = min(cap, self.max_entries)
+                grown = np.zeros((cap, self.c_in, self.c_out), np.float32)
+                grown[:self.n_cached] = self.cache[:self.n_cached]
+                self.cache = grown
+            r = self.w.radius
+            mdx, mdy = missing // self.side - r, missing % self.side - r
+            index, weight = spline_basis(
+                edge_attributes(mdx, mdy, self.width, self.height, self.w.max_offset),
+                self.w.kernel_size)
+            self.cache[self.n_cached:need] = np.einsum("ek,ekio->eio", weight,
+                                                       self.kernel64[index])
+            self.slot[missing] = np.arange(self.n_cached, need)
+            self.n_cached = need
+            macs.add(f"{self.key}.lutbuild", missing.size * 4 * self.c_in * self.c_out)
+            sl = self.slot[key]
+        return sl, self.cache
+
+    def apply(self, feats: np.ndarray, rows: np.ndarray, src: np.ndarray, ptr: np.ndarray,
+              dx: np.ndarray, dy: np.ndarray, macs: MacCounter) -> np.ndarray:
+        """S(feats) on ``rows``: root + bias + messages of the CSR edge list (src, ptr, dx, dy).
+
+        ``src`` are rows of ``feats``; edges of output row i are [ptr[i], ptr[i+1]).
+        """
+        n = rows.size
+        widx, table = self.weights(dx, dy, macs)
+        root_index = self.root_index if not self.kernel else 0
+        # each row's root term first (as an edge from itself with the root weight), then edges
+        ptr_ext = ptr + np.arange(n + 1)
+        src_ext = np.empty(src.size + n, np.int64)
+        w_ext = np.empty(src.size + n, np.int64)
+        is_root = np.zeros(src.size + n, bool)
+        is_root[ptr_ext[:-1]] = True
+        src_ext[is_root] = rows
+        src_ext[~is_root] = src
+        w_ext[is_root] = root_index
+        w_ext[~is_root] = widx
+        macs.add(f"{self.key}.root", n * self.c_in * self.c_out)
+        macs.add(f"{self.key}.msg", src.size * self.c_in * self.c_out)
+        out = np.empty((n, self.c_out), np.float32)
+        out[:] = self.bias
+        feats = np.ascontiguousarray(feats)
+        t0 = time.perf_counter()
+        _csr_messages(feats, src_ext, w_ext, ptr_ext, table, out)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+
+def _linear_rows(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """x @ weight + bias with the row kernel (no BLAS threads); float32 [N, C_out]."""
+    n = x.shape[0]
+    out = np.empty((n, weight.shape[1]), np.float32)
+    out[:] = bias
+    if n:
+        _csr_messages(np.ascontiguousarray(x, np.float32), np.arange(n, dtype=np.int64),
+                      np.zeros(n, np.int64), np.arange(n + 1, dtype=np.int64),
+                      np.ascontiguousarray(weight, np.float32)[None], out)
+    return out
+
+
+class _PooledLevel:
+    """Dense per-voxel state of stage l >= 1 (nodes = non-empty voxels of the previous pool)."""
+
+    def __init__(self, m: int, c_x: int, c_out: int) -> None:
+        self.m = m
+        self.alive = np.zeros(m, bool)
+        self.pos = np.zeros((m, 2), np.int64)
+        self.stamp = np.full(m, NO_FRAME, np.int64)
+        self.count = np.zeros(m, np.int64)
+        self.sumpos = np.zeros((m, 2), np.int64)
+        self.x = np.zeros((m, c_x), np.float32)
+        self.xin = np.zeros((m, c_x + 2), np.float32)
+        self.h = np.zeros((m, c_out), np.float32)
+        self.out = np.zeros((m, c_out), np.float32)
+        self.set_keys(np.zeros(0, np.int64))  # sorted unique src * m + dst
+        self.img: np.ndarray | None = None  # [m, C_img_next] image feature for the next pool
+        self.cluster = np.full(m, -1, np.int64)  # voxel of the next pool (alive nodes)
+        # snapshot taken when this level's structure is updated (read by the stage update)
+        self.was_alive = np.zeros(m, bool)
+        self.pos_before = np.zeros((m, 2), np.int64)
+        self.stamp_changed = np.zeros(0, np.int64)
+
+    def snapshot(self) -> np.ndarray:
+        """Remember alive/pos before a structure update; returns the stamps before it."""
+        self.was_alive = self.alive.copy()
+        self.pos_before = self.pos.copy()
+        return self.stamp.copy()
+
+    def set_keys(self, keys: np.ndarray) -> None:
+        self.keys = keys
+        self.src = keys // self.m
+        self.dst = keys % self.m
+        order = np.argsort(self.dst, kind="stable")
+        self.src_by_dst = self.src[order]  # the same edges sorted by destination
+        self.dst_by_dst = self.dst[order]
+
+    def out_of(self, nodes: np.ndarray) -> np.ndarray:
+        """Destinations of edges leaving ``nodes``."""
+        if nodes.size == 0 or self.src.size == 0:
+            return np.zeros(0, np.int64)
+        flag = np.zeros(self.m, bool)
+        flag[nodes] = True
+        hit = np.zeros(self.m, bool)
+        hit[self.dst[flag[self.src]]] = True
+        return np.flatnonzero(hit)
+
+
+def _voxel(pos: np.ndarray, grid: tuple[int, int], width: int, height: int) -> np.ndarray:
+    """Voxel id (vy * gx + vx) of integer pixel positions [N, 2] (runtime/pooling.py)."""
+    gx, gy = grid
+    return (pos[:, 1] * gy // height) * gx + pos[:, 0] * gx // width
+
+
+def _union(*arrays: np.ndarray) -> np.ndarray:
+    """Sorted union of integer arrays (int64)."""
+    parts = [a for a in arrays if a.size]
+    if not parts:
+        return np.zeros(0, np.int64)
+    a = np.sort(np.concatenate(parts).astype(np.int64, copy=False))
+    keep = np.empty(a.size, bool)
+    keep[0] = True
+    np.not_equal(a[1:], a[:-1], out=keep[1:])
+    return a[keep]
+
+
+def _segments(sorted_keys: np.ndarray) -> np.ndarray:
+    """Start of each run of equal values in a sorted array."""
+    if sorted_keys.size == 0:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+
+
+def _rows_changed(new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    return np.any(new != old, axis=1) if new.shape[0] else np.zeros(0, bool)
+
+
+class IncrementalGNN:
+    """The five graph stages of a bundle over a sliding window, updated per micro-batch.
+
+    ``update(events, t_now)`` inserts a time-sorted micro-batch (EVENT_DTYPE) and expires
+    events with ``t <= t_now - window_us``; ``set_frame(maps)`` makes the 5 fusion maps of a
+    new RGB frame current. ``stage(i)`` returns stage i's nodes in batch order.
+    """
+
+    def __init__(self, net: GraphNetwork, window_us: int, frame_policy: str = "insertion",
+                 capacity: int = 4096) -> None:
+        if frame_policy not in FRAME_POLICIES:
+            raise InputError("frame_policy", "", expected=" or ".join(FRAME_POLICIES),
+                             got=repr(frame_policy))
+        self.net = net
+        self.window_us = int(window_us)
+        self.frame_policy = frame_policy
+        self.capacity = capacity
+        p = net.params
+        self.width, self.height = p.width, p.height
+        self.convs = [(_Conv(st.conv_a, f"{st.name}.conv_a", p.width, p.height),
+                       _Conv(st.conv_b, f"{st.name}.conv_b", p.width, p.height))
+                      for st in net.stages]
+        self.macs = MacCounter()
+        self.frames: dict[int, list[np.ndarray]] = {}
+        self.frame_index = NO_FRAME
+        self._reset()
+
+    # ------------------------------------------------------------------ state
+    def _reset(self) -> None:
+        net = self.net
+        self.graph = IncrementalEventGraph(net.params, self.window_us, self.capacity)
+        st0 = net.stages[0]
+        ca, cb = self.convs[0]
+        c_in0, c_out0 = st0.skip_weight.shape
+        self.img_channels = [c_in0 - 3] + [
+            st.skip_weight.shape[0] - 2 - net.stages[i].skip_weight.shape[1]
+            for i, st in enumerate(net.stages[1:])]
+        s = self.graph.store
+        s.add("stamp", (), np.int64, fill=NO_FRAME)
+        s.add("xin", (c_in0,), np.float32)
+        s.add("h", (c_out0,), np.float32)
+        s.add("out", (c_out0,), np.float32)
+        if len(net.stages) > 1:
+            s.add("img", (self.img_channels[1],), np.float32)
+            s.add("vox", (), np.int64)
+        self.levels: list[_PooledLevel] = []
+        for i in range(1, len(net.stages)):
+            gx, gy = net.stages[i - 1].pool_grid
+            c_prev = net.stages[i - 1].skip_weight.shape[1]
+            c_out = net.stages[i].skip_weight.shape[1]
+            lvl = _PooledLevel(gx * gy, c_prev + self.img_channels[i], c_out)
+            if i + 1 < len(net.stages):
+                lvl.img = np.zeros((gx * gy, self.img_channels[i + 1]), np.float32)
+            self.levels.append(lvl)
+        m1 = self.levels[0].m if self.levels else 0
+        if m1 * m1 > 1 << 26:
+            raise InputError("pool_grids", "pool-1 grid too fine for the dense voxel-pair edge "
+                             "counts", expected="gx * gy <= 8192", got=m1)
+        self.edge_count1 = np.zeros(m1 * m1, np.int32)  # level-0 edges per voxel pair
+
+    def set_frame(self, maps: Sequence[np.ndarray]) -> int:
+        """Make the fusion maps [C_l, h_l, w_l] (5) of a new frame current; returns its index."""
+        if len(maps) != len(self.net.stages):
+            raise InputError("maps", "", expected=f"{len(self.net.stages)} fusion maps",
+                             got=len(maps))
+        self.frame_index += 1
+        self.frames[self.frame_index] = [np.asarray(m, np.float32) for m in maps]
+        if self.frame_policy == "refresh" and self.graph.num_live:
+            events = self.graph.window_events()
+            t_now = self.graph.t_now
+            self._reset()
+            self.update(events, t_now)
+        self._drop_old_frames()
+        return self.frame_index
+
+    def _drop_old_frames(self) -> None:
+        g = self.graph
+        oldest = int(g.col("stamp", g.lo, g.lo + 1)[0]) if g.num_live else self.frame_index
+        for k in [k for k in self.frames if k < min(oldest, self.frame_index)]:
+            del self.frames[k]
+
+    def _sample(self, level_map: int, pos: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+        """Image feature of map ``level_map`` at pixel positions [N, 2], per node's frame."""
+        c = self.img_channels[level_map]
+        out = np.zeros((pos.shape[0], c), np.float32)
+        for s in np.unique(stamps).tolist():
+            if s == NO_FRAME:
+                continue
+            m = stamps == s
+            out[m] = bilinear_sample(self.frames[s][level_map], pos[m, 0], pos[m, 1],
+                                     self.width, self.height)
+        return out
+
+    # ------------------------------------------------------------------ update
+    def update(self, events: np.ndarray, t_now: int | None = None) -> UpdateStats:
+        """Insert a micro-batch, expire old events, bring every stage up to date."""
+        before = self.macs.copy()
+        g = self.graph
+        delta = g.update(events, t_now)
+        e0, e1 = delta.expired
+        n0, n1 = delta.inserted
+        rows: dict[str, int] = {}
+        self._insert_rows(n0, n1)
+        changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, rows)
+        if self.levels:
+            touched, edge_dst = self._pool1(e0, e1, n0, n1, changed0, old_z0, lost)
+            for li, lvl in enumerate(self.levels):
+                name = self.net.stages[li + 1].name
+                oc, died, moved, new_alive = self._stage_pooled(li + 1, lvl, touched, edge_dst,
+                                                                rows, name)
+                if li + 1 < len(self.levels):
+                    touched, edge_dst = self._pool_next(li + 1, lvl, self.levels[li + 1], oc,
+                                                        died, moved, new_alive)
+        self._drop_old_frames()
+        return UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, rows, self.macs.minus(before))
+
+    def _insert_rows(self, n0: int, n1: int) -> None:
+        if n1 == n0:
+            return
+        g = self.graph
+        cols = g.store.cols
+        r = slice(n0 - g.store.base, n1 - g.store.base)
+        pos = np.stack([cols["x"][r], cols["y"][r]], axis=1)
+        stamps = np.full(n1 - n0, self.frame_index, np.int64)
+        cols["stamp"][r] = stamps
+        cols["xin"][r] = np.concatenate(
+            [cols["p"][r].astype(np.float32)[:, None], self._sample(0, pos, stamps),
+             normalised_positions(pos[:, 0], pos[:, 1], self.width, self.height)], axis=1)
+        if self.levels:
+            cols["img"][r] = self._sample(1, pos, stamps)
+            cols["vox"][r] = _voxel(pos, self.net.stages[0].pool_grid, self.width, self.height)
+
+    def _conv0(self, conv: _Conv, rows_seq: np.ndarray, feat: str) -> np.ndarray:
+        """S(feat) on stage-0 rows: self edge + live in-edges; float32 [R, C_out]."""
+        g = self.graph
+        cols = g.store.cols
+        b = g.store.base
+        srcs = np.concatenate([rows_seq[:, None], cols["nbr"][rows_seq - b]], axis=1)
+        valid = srcs >= g.lo
+        src = srcs[valid] - b
+        dst = np.broadcast_to(rows_seq[:, None], srcs.shape)[valid] - b
+        ptr = np.zeros(rows_seq.size + 1, np.int64)
+        np.cumsum(valid.sum(axis=1), out=ptr[1:])
+        dx = cols["x"][src] - cols["x"][dst]
+        dy = cols["y"][src] - cols["y"][dst]
+        return conv.apply(cols[feat], rows_seq - b, src, ptr, dx, dy, self.macs)
+
+    def _stage0(self, e0: int, e1: int, n0: int, n1: int, rows: dict[str, int]):
+        """Stage 0 on the events. Returns (rows whose output changed, their old pool input)."""
+        g = self.graph
+        cols = g.store.cols
+        b = g.store.base
+        st = self.net.stages[0]
+        ca, cb = self.convs[0]
+        new = np.arange(n0, n1, dtype=np.int64)
+        lost = self._lost_in_edges(e0, e1)
+        ra = _union(lost, new)
+        if ra.size:
+            h_new = np.maximum(self._conv0(ca, ra, "xin"), 0.0)
+            old_part = np.isin(ra, lost, assume_unique=True)
+            ch = ra[old_part][_rows_changed(h_new[old_part], cols["h"][ra[old_part] - b])]
+            cols["h"][ra - b] = h_new
+            rb = _union(ra, g.out_neighbors(ch))
+        else:
+            rb = ra
+        rows[f"{st.name}.conv_a"] = int(ra.size)
+        rows[f"{st.name}.conv_b"] = int(rb.size)
+        if rb.size == 0:
+            return rb, (rb, np.zeros((0, 0), np.float32)), lost
+        rr = rb - b
+        xin = cols["xin"][rr]
+        self.macs.add(f"{st.name}.skip", rr.size * xin.shape[1] * st.skip_weight.shape[1])
+        out = np.maximum(self._conv0(cb, rb, "h") + _linear_rows(xin, st.skip_weight, st.skip_bias),
+                         0.0).astype(np.float32)
+        is_old = rb < n0
+        diff = np.ones(rb.size, bool)
+        diff[is_old] = _rows_changed(out[is_old], cols["out"][rr[is_old]])
+        changed = rb[diff]
+        old_changed = changed[changed < n0]
+        old_z = (np.concatenate([cols["out"][old_changed - b], cols["img"][old_changed - b]],
+                                axis=1) if self.levels else np.zeros((0, 0), np.float32))
+        cols["out"][rr] = out
+        return changed, (old_changed, old_z), lost
+
+    def _lost_in_edges(self, e0: int, e1: int) -> np.ndarray:
+        """Live events with an in-edge from the expired events [e0, e1)."""
+        g = self.graph
+        if e1 == e0 or g.num_live == 0:
+            return np.zeros(0, np.int64)
+        b = g.store.base
+        t_last = int(g.store.cols["t"][e1 - 1 - b])
+        t = g.col("t")
+        stop = g.lo + int(np.searchsorted(t, t_last + self.net.params.time_gate_us, side="right"))
+        nbr = g.col("nbr", g.lo, stop)
+        hit = ((nbr >= e0) & (nbr < e1)).any(axis=1)
+        return np.flatnonzero(hit).astype(np.int64) + g.lo
+
+    # ------------------------------------------------------------------ pooling into stage 1
+    def _pool1(self, e0, e1, n0, n1, changed0, old, lost):
+        """Members, positions, pooled features and edges of stage 1 after the stage-0 update."""
+        g = self.graph
+        cols = g.store.cols
+        b = g.store.base
+        lvl = self.levels[0]
+        m = lvl.m
+        st0 = self.net.stages[0]
+        old_changed, old_z = old
+        vox = cols["vox"]
+        # --- edges: level-0 edges removed (touching expired events) and added (new events)
+        s_exp, d_exp = g.edges_of(e0, e1, valid_from=e0)
+        nbr_lost = g.store.cols["nbr"][lost - b]
+        hit = (nbr_lost >= e0) & (nbr_lost < e1)
+        d_lost = np.broadcast_to(lost[:, None], nbr_lost.shape)[hit]
+        s_lost = nbr_lost[hit]
+        s_new, d_new = g.edges_of(n0, n1)
+        rem_s = np.concatenate([s_exp, s_lost])
+        rem_d = np.concatenate([d_exp, d_lost])
+        key_rem = vox[rem_s - b] * m + vox[rem_d - b]
+        key_rem = key_rem[vox[rem_s - b] != vox[rem_d - b]]
+        key_add = vox[s_new - b] * m + vox[d_new - b]
+        key_add = key_add[vox[s_new - b] != vox[d_new - b]]
+        edge_dst = np.zeros(0, np.int64)
+        if key_rem.size or key_add.size:
+            keys, inv = np.unique(np.concatenate([key_rem, key_add]), return_inverse=True)
+            w = np.concatenate([-np.ones(key_rem.size), np.ones(key_add.size)])
+            dk = np.rint(np.bincount(inv.ravel(), weights=w, minlength=keys.size)).astype(np.int32)
+            before = self.edge_count1[keys] > 0
+            self.edge_count1[keys] += dk
+            after = self.edge_count1[keys] > 0
+            flip = before != after
+            if flip.any():
+                gone = keys[before & ~after]
+                came = keys[~before & after]
+                kept = lvl.keys[~np.isin(lvl.keys, gone, assume_unique=True)]
+                lvl.set_keys(np.union1d(kept, came))
+                edge_dst = np.unique(keys[flip] % m)
+        # --- members
+        exp_v = vox[e0 - b:e1 - b]
+        new_v = vox[n0 - b:n1 - b]
+        lvl.count += np.bincount(new_v, minlength=m) - np.bincount(exp_v, minlength=m)
+        pos_cols = (cols["x"], cols["y"])
+        for k in range(2):
+            lvl.sumpos[:, k] += (np.bincount(new_v, weights=pos_cols[k][n0 - b:n1 - b], minlength=m)
+                                 - np.bincount(exp_v, weights=pos_cols[k][e0 - b:e1 - b],
+                                               minlength=m)).astype(np.int64)
+        ch_v = vox[changed0 - b]
+        touched = _union(exp_v, new_v, ch_v)
+        old_stamp = lvl.snapshot()
+        if touched.size == 0:
+            lvl.stamp_changed = touched
+            return touched, edge_dst
+        was_alive = lvl.was_alive
+        alive_t = lvl.count[touched] > 0
+        # --- pooled features of touched voxels
+        reduce = st0.pool_reduce
+        full = np.zeros(m, bool)
+        if reduce == "max":
+            # members that left or changed: do they attain the old max in some channel?
+            out_cur = cols["out"]
+            if e1 > e0:
+                z_exp = np.concatenate([out_cur[e0 - b:e1 - b], cols["img"][e0 - b:e1 - b]], axis=1)
+                att = np.any(z_exp == lvl.x[exp_v], axis=1)
+                full[exp_v[att]] = True
+            if old_changed.size:
+                oc_v = vox[old_changed - b]
+                att = np.any(old_z == lvl.x[oc_v], axis=1)
+                full[oc_v[att]] = True
+        else:
+            full[touched] = True
+        full &= lvl.count > 0
+        incr = touched[alive_t & ~full[touched]]
+        if incr.size:
+            # max(old, new values of joining or changed members)
+            grow = _union(np.arange(n0, n1, dtype=np.int64), changed0)
+            gv = vox[grow - b]
+            sel = np.isin(gv, incr)
+            grow, gv = grow[sel], gv[sel]
+            lvl.x[incr[~was_alive[incr]]] = -np.inf
+            lvl.stamp[incr[~was_alive[incr]]] = NO_FRAME
+            if grow.size:
+                order = np.argsort(gv, kind="stable")
+                grow, gv = grow[order], gv[order]
+                starts = _segments(gv)
+                heads = gv[starts]
+                zg = np.concatenate([cols["out"][grow - b], cols["img"][grow - b]], axis=1)
+                lvl.x[heads] = np.maximum(lvl.x[heads], np.maximum.reduceat(zg, starts, axis=0))
+                lvl.stamp[heads] = np.maximum(
+                    lvl.stamp[heads], np.maximum.reduceat(cols["stamp"][grow - b], starts))
+        fv = np.flatnonzero(full)
+        if fv.size:
+            live_v = g.col("vox")
+            members = np.flatnonzero(full[live_v]) + (g.lo - b)
+            mv = vox[members]
+            order = np.argsort(mv, kind="stable")
+            members, mv = members[order], mv[order]
+            starts = _segments(mv)
+            z = np.concatenate([cols["out"][members], cols["img"][members]], axis=1)
+            if reduce == "max":
+                red = np.maximum.reduceat(z, starts, axis=0)
+            else:
+                red = (np.add.reduceat(z.astype(np.float64), starts, axis=0)
+                       / np.diff(np.append(starts, mv.size))[:, None]).astype(np.float32)
+            lvl.x[mv[starts]] = red
+            lvl.stamp[mv[starts]] = np.maximum.reduceat(cols["stamp"][members], starts)
+        alive_v = touched[alive_t]
+        lvl.pos[alive_v] = lvl.sumpos[alive_v] // lvl.count[alive_v][:, None]
+        dead_v = touched[~alive_t]
+        lvl.x[dead_v] = 0.0
+        lvl.stamp[dead_v] = NO_FRAME
+        lvl.stamp_changed = touched[lvl.stamp[touched] != old_stamp[touched]]
+        return touched, edge_dst
+
+    # ------------------------------------------------------------------ stages 1..4
+    def _stage_pooled(self, si: int, lvl: _PooledLevel, touched: np.ndarray, edge_dst: np.ndarray,
+                      rows: dict[str, int], name: str):
+        """Bring stage ``si`` up to date; returns (out changed, died, moved, newly alive)."""
+        st = self.net.stages[si]
+        ca, cb = self.convs[si]
+        was_alive = lvl.was_alive
+        lvl.alive[touched] = lvl.count[touched] > 0
+        alive = lvl.alive
+        t_alive = touched[alive[touched]]
+        old_xin = lvl.xin[t_alive].copy()
+        new_xin = np.concatenate(
+            [lvl.x[t_alive], normalised_positions(lvl.pos[t_alive, 0], lvl.pos[t_alive, 1],
+                                                  self.width, self.height)], axis=1)
+        newly = was_alive[t_alive] == 0
+        xc_mask = newly | _rows_changed(new_xin, old_xin)
+        xc = t_alive[xc_mask]
+        lvl.xin[t_alive] = new_xin
+        moved = t_alive[~newly & np.any(lvl.pos[t_alive] != lvl.pos_before[t_alive], axis=1)]
+        died = touched[was_alive[touched] & ~alive[touched]]
+        lvl.xin[died] = 0.0
+        e_in = edge_dst[alive[edge_dst]] if edge_dst.size else edge_dst
+        xp = _union(xc, moved)
+        ra = _union(xp, e_in, lvl.out_of(xp))
+        ra = ra[alive[ra]]
+        hc = np.zeros(0, np.int64)
+        if ra.size:
+            h_new = np.maximum(self._conv_pooled(ca, lvl, ra, lvl.xin), 0.0)
+            diff = ~was_alive[ra] | _rows_changed(h_new, lvl.h[ra])
+            hc = ra[diff]
+            lvl.h[ra] = h_new
+        hp = _union(hc, moved)
+        rb = _union(hp, xc, e_in, lvl.out_of(hp))
+        rb = rb[alive[rb]]
+        oc = np.zeros(0, np.int64)
+        if rb.size:
+            xin = lvl.xin[rb]
+            self.macs.add(f"{name}.skip", rb.size * xin.shape[1] * st.skip_weight.shape[1])
+            out = np.maximum(self._conv_pooled(cb, lvl, rb, lvl.h)
+                             + _linear_rows(xin, st.skip_weight, st.skip_bias),
+                             0.0).astype(np.float32)
+            diff = ~was_alive[rb] | _rows_changed(out, lvl.out[rb])
+            oc = rb[diff]
+            lvl.out[rb] = out
+        lvl.h[died] = 0.0
+        lvl.out[died] = 0.0
+        rows[f"{name}.conv_a"] = int(ra.size)
+        rows[f"{name}.conv_b"] = int(rb.size)
+        return oc, died, moved, t_alive[newly]
+
+    def _conv_pooled(self, conv: _Conv, lvl: _PooledLevel, rows_: np.ndarray,
+                     feats: np.ndarray) -> np.ndarray:
+        """S(feats) on voxel rows ``rows_`` (sorted) of a pooled level."""
+        flag = np.zeros(lvl.m, bool)
+        flag[rows_] = True
+        sel = flag[lvl.dst_by_dst]
+        es, ed = lvl.src_by_dst[sel], lvl.dst_by_dst[sel]
+        loc = np.full(lvl.m, -1, np.int64)
+        loc[rows_] = np.arange(rows_.size)
+        ptr = np.zeros(rows_.size + 1, np.int64)
+        np.cumsum(np.bincount(loc[ed], minlength=rows_.size), out=ptr[1:])
+        dx = lvl.pos[es, 0] - lvl.pos[ed, 0]
+        dy = lvl.pos[es, 1] - lvl.pos[ed, 1]
+        return conv.apply(feats, rows_, es, ptr, dx, dy, self.macs)
+
+    def _pool_next(self, si: int, lvl: _PooledLevel, nxt: _PooledLevel, oc, died, moved, newly):
+        """Pool stage ``si`` (level ``lvl``) into the next level; returns (touched, edge dsts)."""
+        st = self.net.stages[si]
+        grid = st.pool_grid
+        alive = lvl.alive
+        resample = _union(moved, newly, lvl.stamp_changed)
+        resample = resample[alive[resample]]
+        if resample.size:
+            lvl.img[resample] = self._sample(si + 1, lvl.pos[resample], lvl.stamp[resample])
+        old_cluster = lvl.cluster.copy()
+        upd = _union(resample, oc, died)
+        if upd.size:
+            cl = np.where(alive[upd], _voxel(lvl.pos[upd], grid, self.width, self.height), -1)
+            lvl.cluster[upd] = cl
+        aff = _union(old_cluster[upd], lvl.cluster[upd]) if upd.size else np.zeros(0, np.int64)
+        aff = aff[aff >= 0]
+        # edges of the next level: unique cluster pairs of this level's edges
+        cs, cd = lvl.cluster[lvl.src], lvl.cluster[lvl.dst]
+        k = cs != cd
+        new_keys = np.unique(cs[k] * nxt.m + cd[k])
+        changed_keys = np.setxor1d(new_keys, nxt.keys, assume_unique=True)
+        nxt.set_keys(new_keys)
+        edge_dst = np.unique(changed_keys % nxt.m)
+        old_stamp = nxt.snapshot()
+        if aff.size:
+            flag = np.zeros(nxt.m, bool)
+            flag[aff] = True
+            members = np.flatnonzero(alive & (lvl.cluster >= 0))
+            members = members[flag[lvl.cluster[members]]]
+            nxt.count[aff] = 0
+            nxt.sumpos[aff] = 0
+            nxt.x[aff] = 0.0
+            nxt.stamp[aff] = NO_FRAME
+            if members.size:
+                mc = lvl.cluster[members]
+                order = np.argsort(mc, kind="stable")
+                members, mc = members[order], mc[order]
+                starts = _segments(mc)
+                heads = mc[starts]
+                cnt = np.diff(np.append(starts, mc.size))
+                z = np.concatenate([lvl.out[members], lvl.img[members]], axis=1)
+                if st.pool_reduce == "max":
+                    red = np.maximum.reduceat(z, starts, axis=0)
+                else:
+                    red = (np.add.reduceat(z.astype(np.float64), starts, axis=0)
+                           / cnt[:, None]).astype(np.float32)
+                nxt.count[heads] = cnt
+                nxt.sumpos[heads] = np.add.reduceat(lvl.pos[members], starts, axis=0)
+                nxt.x[heads] = red
+                nxt.stamp[heads] = np.maximum.reduceat(lvl.stamp[members], starts)
+                nxt.pos[heads] = nxt.sumpos[heads] // cnt[:, None]
+        nxt.stamp_changed = aff[nxt.stamp[aff] != old_stamp[aff]]
+        return aff, edge_dst
+
+    # ------------------------------------------------------------------ outputs
+    def stage(self, i: int) -> GraphState:
+        """Stage ``i``'s nodes in batch order: pixel positions, output features, edges."""
+        g = self.graph
+        if i == 0:
+            src, dst = g.edges_of(g.lo, g.hi)
+            seq = np.arange(g.lo, g.hi)
+            s_all = np.concatenate([seq, src]) - g.lo
+            d_all = np.concatenate([seq, dst]) - g.lo
+            o = np.lexsort((-s_all, d_all))  # by dst, self edge first, then newest source
+            pos = np.stack([g.col("x"), g.col("y")], axis=1)
+            return GraphState(pos, g.col("out").copy(), s_all[o], d_all[o])
+        lvl = self.levels[i - 1]
+        nodes = np.flatnonzero(lvl.alive)
+        loc = np.full(lvl.m, -1, np.int64)
+        loc[nodes] = np.arange(nodes.size)
+        return GraphState(lvl.pos[nodes].copy(), lvl.out[nodes].copy(), loc[lvl.src], loc[lvl.dst])
+
+    def stage_hidden(self, i: int) -> np.ndarray:
+        """h = relu(S_a(xin)) of stage ``i`` in batch order."""
+        if i == 0:
+            return self.graph.col("h").copy()
+        lvl = self.levels[i - 1]
+        return lvl.h[lvl.alive].copy()
+
+    def output(self) -> GraphOutput:
+        """Stage-4/5 states and the graph detection maps, as ``GraphNetwork.run`` returns them."""
+        net = self.net
+        s1, s2 = self.stage(3), self.stage(4)
+        det = [net._det_map(s, head, hw) for s, head, hw in
+               zip((s1, s2), net.det_heads, net.det_maps)]
+        counts = {"events": self.graph.num_live}
+        return GraphOutput(s1, s2, det, counts)
+
+    def bytes_bound(self, max_window_events: int, max_batch_events: int,
+                    max_frames: int | None = None) -> int:
+        """An upper bound on ``nbytes()`` with at most ``max_window_events`` live events and
+        ``max_batch_events`` per update.
+
+        The RowStore holds the previous window plus the new batch and doubles while that needs
+        more than half of it: capacity <= 4 (max_window + max_batch) rows (or the initial one).
+        Frames: those stamped on live events (``max_frames``; default window / 1 ms + 2).
+        Kernel-mode offset caches: at most ``cache_bytes`` each.
+        """
+        s = self.graph.store
+        row = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in s.cols.values())
+        rows = max(self.capacity, 4 * (max_window_events + max_batch_events))
+        fixed = self.graph.fifo.nbytes + self.graph.fifo_ptr.nbytes + self.edge_count1.nbytes
+        for lvl in self.levels:
+            m = lvl.m
+            fixed += sum(a.nbytes for a in vars(lvl).values()
+                         if isinstance(a, np.ndarray) and a.shape[:1] == (m,))
+            fixed += 3 * 8 * m * m  # edge keys and their two orderings: at most m^2 pairs
+        n_frames = max_frames if max_frames is not None else self.window_us // 1000 + 2
+        frame_bytes = max((sum(x.nbytes for x in maps) for maps in self.frames.values()),
+                          default=0)
+        caches = sum(c.max_nbytes() for pair in self.convs for c in pair)
+        return int(row * rows + fixed + caches + n_frames * frame_bytes)
+
+    def nbytes(self) -> int:
+        """Memory held by the state (bytes), frames included."""
+        total = self.graph.nbytes() + self.edge_count1.nbytes
+        for lvl in self.levels:
+            total += sum(a.nbytes for a in vars(lvl).values() if isinstance(a, np.ndarray))
+        total += sum(m.nbytes for maps in self.frames.values() for m in maps)
+        total += sum(c.nbytes() for pair in self.convs for c in pair)
+        return int(total)

@@ -1,0 +1,265 @@
+"""The event graph, kept up to date as events arrive and expire (asynchronous runtime).
+
+Same definition as the batch builder (runtime/graph.py): event i connects to older events j of
+the window inside the (2r+1)^2 pixel square with ``t_i - t_j <= time_gate_us``, at most
+``per_pixel = min(max_neighbors - 1, fifo_depth)`` per pixel (newest first), at most
+``max_neighbors - 1`` in all (newest first), plus the self edge; edges point older -> newer.
+
+Incremental form. Events get a global sequence number (``seq``, stream order). The window is
+``(t_now - window_us, t_now]``. Two facts make the update exact:
+
+* a new event's neighbours are all older, so inserting events never changes an existing
+  event's in-edges;
+* expiry removes a prefix of the stream, and the neighbour selection is "newest first", so the
+  in-edges of a surviving event after expiry are its old in-edges minus the expired sources
+  (no older event can take their place: it is older still, hence expired too).
+
+Neighbour search: a per-pixel FIFO (ring) keeps the newest ``per_pixel`` events of every pixel
+(deeper entries can never be selected: the per-pixel cut keeps the newest ``per_pixel``, so a
+``fifo_depth`` beyond that changes nothing); it persists across micro-batches. Each new event,
+in stream order, reads the rings of the (2r+1)^2 pixels around it newest first into a sorted
+top-k list (leaving a pixel at the first entry that is expired, outside the time gate, or older
+than the current k-th newest), then is pushed into its own pixel's ring: the one-pass algorithm
+of ``build_event_graph`` with its state kept between calls (tested against it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from eventad.runtime.errors import InputError
+from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.graph import GraphParams
+
+
+@numba.njit(cache=True, nogil=True)
+def _search_insert(x, y, t, seq0, tcol, base, lo, ring, head, width, height, r, gate, k_max,
+                   per_pixel, nbr):  # pragma: no cover - compiled
+    """For new events seq0 + i: nbr[i, :] = newest-first neighbour seqs (-1 padded); push i."""
+    top = np.empty(k_max + 1, np.int64)
+    for i in range(x.shape[0]):
+        xi, yi, ti = x[i], y[i], t[i]
+        found = 0
+        for yy in range(max(yi - r, 0), min(yi + r + 1, height)):
+            for xx in range(max(xi - r, 0), min(xi + r + 1, width)):
+                q = yy * width + xx
+                c = min(head[q], per_pixel)
+                slot = (head[q] - 1) % per_pixel if c > 0 else 0
+                for _ in range(c):  # newest first
+                    j = ring[q, slot]
+                    slot = slot - 1 if slot > 0 else per_pixel - 1
+                    if j < lo or ti - tcol[j - base] > gate:
+                        break  # older entries are expired / outside the gate too
+                    if found == k_max and j < top[k_max - 1]:
+                        break
+                    p = found if found < k_max else k_max - 1
+                    while p > 0 and top[p - 1] < j:
+                        top[p] = top[p - 1]
+                        p -= 1
+                    top[p] = j
+                    if found < k_max:
+                        found += 1
+        for k in range(k_max):
+            nbr[i, k] = top[k] if k < found else -1
+        q = yi * width + xi
+        ring[q, head[q] % per_pixel] = seq0 + i
+        head[q] += 1
+
+
+class RowStore:
+    """Named columns addressed by a global sequence number: row = seq - base.
+
+    Rows are appended at the end and dropped from the front (a sliding window). When the
+    buffer is full the kept rows are moved to the front, or the buffer doubles.
+    """
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.base = 0
+        self.capacity = int(capacity)
+        self.cols: dict[str, np.ndarray] = {}
+        self._fill: dict[str, object] = {}
+
+    def add(self, name: str, tail: tuple[int, ...], dtype, fill=0) -> None:
+        """Register a column of shape [capacity, *tail]."""
+        self.cols[name] = np.full((self.capacity, *tail), fill, dtype=dtype)
+        self._fill[name] = fill
+
+    def reserve(self, end_seq: int, keep_from: int) -> None:
+        """Make rows up to ``end_seq`` (exclusive) addressable; rows before ``keep_from`` may go."""
+        if end_seq - self.base <= self.capacity:
+            return
+        keep_from = max(keep_from, self.base)
+        live = end_seq - keep_from
+        cap = self.capacity
+        while live > cap // 2:  # keep at least half free after the move
+            cap *= 2
+        shift = keep_from - self.base
+        n_old = max(0, self.capacity - shift)
+        for name, arr in self.cols.items():
+            if cap != self.capacity:
+                new = np.full((cap, *arr.shape[1:]), self._fill[name], dtype=arr.dtype)
+            else:
+                new = arr
+            new[:n_old] = arr[shift:shift + n_old]
+            self.cols[name] = new
+        self.capacity = cap
+        self.base = keep_from
+
+    def rows(self, seq: np.ndarray | int) -> np.ndarray | int:
+        """Row index of sequence number(s)."""
+        return seq - self.base
+
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.cols.values()))
+
+
+@dataclass(frozen=True)
+class GraphDelta:
+    """What one update changed. Sequence ranges are half-open [start, stop)."""
+
+    expired: tuple[int, int]  # events that left the window
+    inserted: tuple[int, int]  # events that entered it
+    dropped_late: int  # new events already outside the window at t_now (never inserted)
+    t_now: int
+
+
+class IncrementalEventGraph:
+    """Events of the sliding window, their in-edges, and a per-pixel FIFO for the search.
+
+    Columns in ``store``: x, y (int64), t (int64), p (int8), nbr [K] (seq of the older
+    neighbours, newest first, -1 padded; K = max_neighbors - 1). The GNN state registers its own
+    per-event columns in the same store so that they move together.
+    """
+
+    def __init__(self, params: GraphParams, window_us: int, capacity: int = 4096) -> None:
+        if window_us <= 0:
+            raise InputError("window_us", "", expected="> 0", got=window_us)
+        self.params = params
+        self.window_us = int(window_us)
+        self.k = params.max_neighbors - 1
+        self.per_pixel = max(0, min(self.k, params.fifo_depth))
+        self.store = RowStore(capacity)
+        s = self.store
+        s.add("x", (), np.int64)
+        s.add("y", (), np.int64)
+        s.add("t", (), np.int64)
+        s.add("p", (), np.int8)
+        s.add("nbr", (max(self.k, 1),), np.int64, fill=-1)
+        npix = params.width * params.height
+        self.fifo = np.full((npix, max(self.per_pixel, 1)), -1, dtype=np.int64)
+        self.fifo_ptr = np.zeros(npix, dtype=np.int64)
+        self.lo = 0  # first live seq
+        self.hi = 0  # next seq
+        self.t_now: int | None = None
+
+    # ------------------------------------------------------------------ views
+    def col(self, name: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
+        """Column ``name`` for seqs [start, stop) (default: the live window)."""
+        start = self.lo if start is None else start
+        stop = self.hi if stop is None else stop
+        b = self.store.base
+        return self.store.cols[name][start - b:stop - b]
+
+    @property
+    def num_live(self) -> int:
+        return self.hi - self.lo
+
+    def window_events(self) -> np.ndarray:
+        """The live window as an EVENT_DTYPE array (time order)."""
+        ev = np.empty(self.num_live, dtype=EVENT_DTYPE)
+        for f in ("x", "y", "t", "p"):
+            ev[f] = self.col(f)
+        return ev
+
+    # ------------------------------------------------------------------ update
+    def update(self, events: np.ndarray, t_now: int | None = None) -> GraphDelta:
+        """Expire events with ``t <= t_now - window_us``, then insert ``events`` (time-sorted).
+
+        ``t_now`` defaults to the last event's time (or the previous t_now with no events).
+        """
+        p = self.params
+        if events.dtype != EVENT_DTYPE:
+            raise InputError("events", "", expected=f"dtype {EVENT_DTYPE}", got=events.dtype)
+        t_new = events["t"].astype(np.int64)
+        if t_new.size and np.any(np.diff(t_new) < 0):
+            raise InputError("events", "micro-batch not sorted by time", field="t",
+                             expected="non-decreasing timestamps")
+        t_last = int(self.col("t", self.hi - 1, self.hi)[0]) if self.hi > self.lo else None
+        if t_new.size and t_last is not None and t_new[0] < t_last:
+            raise InputError("events", "timestamps go backwards between micro-batches", field="t",
+                             expected=f">= {t_last}", got=int(t_new[0]))
+        if t_now is None:
+            t_now = int(t_new[-1]) if t_new.size else (self.t_now if self.t_now is not None else 0)
+        if self.t_now is not None and t_now < self.t_now:
+            raise InputError("t_now", "time goes backwards", expected=f">= {self.t_now}", got=t_now)
+        if t_new.size and t_new[-1] > t_now:
+            raise InputError("t_now", "events after t_now", expected=f">= {int(t_new[-1])}",
+                             got=t_now)
+        self.t_now = int(t_now)
+        cut = t_now - self.window_us  # events with t <= cut leave
+        # expiry: a prefix of the live range
+        lo_old = self.lo
+        t_live = self.col("t")
+        self.lo = lo_old + int(np.searchsorted(t_live, cut, side="right"))
+        keep = t_new > cut
+        dropped = int(t_new.size - np.count_nonzero(keep))
+        events = events[keep]
+        n = int(events.shape[0])
+        start = self.hi
+        self.store.reserve(start + n, keep_from=lo_old)
+        if n == 0:
+            return GraphDelta((lo_old, self.lo), (start, start), dropped, self.t_now)
+        b = self.store.base
+        rows = slice(start - b, start + n - b)
+        cols = self.store.cols
+        x = events["x"].astype(np.int64)
+        y = events["y"].astype(np.int64)
+        t = events["t"].astype(np.int64)
+        cols["x"][rows] = x
+        cols["y"][rows] = y
+        cols["t"][rows] = t
+        cols["p"][rows] = events["p"]
+        cols["nbr"][rows] = -1
+        if self.per_pixel > 0 and self.k > 0:
+            _search_insert(x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr,
+                           p.width, p.height, p.radius_px, p.time_gate_us, self.k, self.per_pixel,
+                           cols["nbr"][rows])
+        self.hi = start + n
+        return GraphDelta((lo_old, self.lo), (start, self.hi), dropped, self.t_now)
+
+    # ------------------------------------------------------------------ queries
+    def edges_of(self, start: int, stop: int, valid_from: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """In-edges (src seq, dst seq) of events [start, stop) without self edges.
+
+        Only sources with seq >= ``valid_from`` (default: the live window) are returned.
+        """
+        valid_from = self.lo if valid_from is None else valid_from
+        nbr = self.col("nbr", start, stop)
+        ok = nbr >= valid_from
+        dst = np.broadcast_to(np.arange(start, stop, dtype=np.int64)[:, None], nbr.shape)
+        return nbr[ok], dst[ok]
+
+    def out_neighbors(self, seqs: np.ndarray) -> np.ndarray:
+        """Live events with an in-edge from one of ``seqs`` (sorted, live), sorted, unique."""
+        if seqs.size == 0:
+            return seqs
+        s0 = int(seqs[0])
+        t = self.col("t", s0, self.hi)
+        t_max = int(self.store.cols["t"][int(seqs[-1]) - self.store.base])
+        stop = s0 + int(np.searchsorted(t, t_max + self.params.time_gate_us, side="right"))
+        flag = np.zeros(stop - s0, dtype=bool)
+        flag[seqs - s0] = True
+        nbr = self.col("nbr", s0, stop)
+        rel = nbr - s0
+        ok = (rel >= 0) & (rel < flag.shape[0])
+        hit = np.zeros(nbr.shape, dtype=bool)
+        hit[ok] = flag[rel[ok]]
+        return np.flatnonzero(hit.any(axis=1)).astype(np.int64) + s0
+
+    def nbytes(self) -> int:
+        """Memory held by the window and the FIFOs (bytes)."""
+        return self.store.nbytes() + self.fifo.nbytes + self.fifo_ptr.nbytes

@@ -1,0 +1,189 @@
+"""The asynchronous loop: batch-equal at frames, inter-frame head updates, overload policies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from eventad.runtime.bundle import load_bundle
+from eventad.runtime.errors import InputError
+from eventad.runtime.incremental import IncrementalGNN
+from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.realtime import (
+    ArraySource,
+    RealtimeOptions,
+    SyntheticStream,
+    TrackBook,
+    detection_delay_ms,
+    run_clip_async,
+    run_realtime,
+)
+from tests.conftest import synthetic_clip
+
+
+@pytest.fixture(scope="module")
+def backend(tiny_bundle):
+    return OnnxBackend(load_bundle(tiny_bundle), threads=1)
+
+
+@pytest.fixture(scope="module")
+def cfg(tiny_bundle):
+    return load_bundle(tiny_bundle).config
+
+
+def _frame_scores(rows):
+    fr = [r for r in rows if r.get("kind", "frame") == "frame"]
+    return np.array([r["score"] for r in fr]), [(r["frame"], r["track_id"]) for r in fr]
+
+
+def test_refresh_policy_reproduces_the_batch_runtime(backend, cfg):
+    clip = synthetic_clip(n_frames=3)
+    ref = run_clip(clip, backend, cfg)
+    res = run_clip_async(clip, backend, cfg, RealtimeOptions(head_rate_ms=None),
+                         frame_policy="refresh")
+    s_ref, k_ref = _frame_scores(ref.rows)
+    s_rt, k_rt = _frame_scores(res.rows)
+    assert k_rt == k_ref and len(k_ref) == 9
+    np.testing.assert_allclose(s_rt, s_ref, atol=1e-4, rtol=0)
+    # the default (insertion) policy differs only through the image features of older events
+    ins = run_clip_async(clip, backend, cfg, RealtimeOptions(head_rate_ms=None))
+    assert _frame_scores(ins.rows)[1] == k_ref
+    assert np.abs(_frame_scores(ins.rows)[0] - s_ref).max() < 0.1
+
+
+def test_inter_frame_updates_peek_without_changing_frame_scores(backend, cfg):
+    clip = synthetic_clip(n_frames=3)
+    plain = run_clip_async(clip, backend, cfg, RealtimeOptions(head_rate_ms=None))
+    inter = run_clip_async(clip, backend, cfg, RealtimeOptions(head_rate_ms=10.0))
+    s0, k0 = _frame_scores(plain.rows)
+    s1, k1 = _frame_scores(inter.rows)
+    assert k0 == k1
+    np.testing.assert_allclose(s1, s0, atol=1e-6, rtol=0)  # head states committed at frames only
+    between = [r for r in inter.rows if r["kind"] == "inter"]
+    times = sorted({r["t_us"] for r in between})
+    frames = set(clip.frame_times_us.tolist())
+    assert times and not frames & set(times)
+    assert all(t % 10_000 == 0 for t in times)
+    # 4 head ticks between two frames 50 ms apart, 3 tracks each
+    assert inter.summary()["head_inter"] == len(times) == 2 * 4
+    assert len(between) == 3 * len(times)
+    # after its second frame, a track's box moves with its velocity (6 px per 50 ms here)
+    t1 = int(clip.frame_times_us[1])
+    b0 = [r["box"][0] for r in between if r["track_id"] == 1 and r["t_us"] > t1]
+    np.testing.assert_allclose(np.diff(b0), 6 * 10 / 50, atol=1e-3)
+    first = [r["box"][0] for r in between if r["track_id"] == 1 and r["t_us"] < t1]
+    assert len(set(first)) == 1  # seen once: carried without motion
+
+
+def test_track_book_carries_boxes_by_velocity():
+    tb = TrackBook(320, 240)
+    tb.observe(0, np.array([7]), np.array([[10, 20, 30, 40]], np.float32))
+    ids, b = tb.boxes_at(25_000)
+    np.testing.assert_allclose(b, [[10, 20, 30, 40]])  # seen once: velocity 0
+    tb.observe(50_000, np.array([7, 8]), np.array([[20, 10, 30, 44], [5, 5, 5, 5]], np.float32))
+    ids, b = tb.boxes_at(75_000)
+    assert ids.tolist() == [7, 8]
+    np.testing.assert_allclose(b[0], [25, 5, 30, 46], atol=1e-5)  # half a frame further
+    np.testing.assert_allclose(b[1], [5, 5, 5, 5])
+    _, far = tb.boxes_at(10_000_000)
+    assert far[0, 1] == 0 and far[0, 0] == 319  # clipped to the sensor
+
+
+def test_detection_delay():
+    rows = [{"t_us": t, "track_id": k, "score": s} for t, k, s in
+            [(90, 3, 0.9), (100, 3, 0.2), (105, 1, 0.95), (110, 3, 0.7), (150, 3, 0.8)]]
+    assert detection_delay_ms(rows, 100, [3], 0.5) == pytest.approx(0.010)
+    assert detection_delay_ms(rows, 100, [3], 0.99) is None
+
+
+def _overload_run(backend, policy: str, rate: float = 3e6, duration_us: int = 600_000):
+    net = backend.gnn
+    gnn = IncrementalGNN(net, 50_000)
+    src = SyntheticStream(rate, duration_us, 320, 240, seed=3)
+    opts = RealtimeOptions(micro_batch_us=5_000, head_rate_ms=None, max_speed=False,
+                           queue_events=4_000, max_lag_ms=20.0, overload=policy,
+                           max_window_events=30_000)
+    res = run_realtime(src, gnn, opts)
+    return res, src, gnn
+
+
+@pytest.mark.parametrize("policy", ["drop-oldest", "subsample"])
+def test_overload_drops_are_counted_and_lag_is_bounded(backend, policy):
+    res, src, gnn = _overload_run(backend, policy)
+    s = res.summary()
+    assert s["events_in"] == src.generated  # every event is processed or counted as dropped
+    assert s["events_in"] == s["events_processed"] + s["events_dropped"]
+    assert s["events_dropped"] > s["events_processed"]  # 3 M ev/s is far beyond this machine
+    if policy == "subsample":
+        assert s["dropped"]["dropped_subsample"] > 0
+        assert max(u["subsample"] for u in res.updates) > 1
+    # the lag is cut back to the limit at every boundary: it never exceeds the limit by more
+    # than one update's processing time (plus the boundary step)
+    worst_update_ms = max(u["latency_ms"] for u in res.updates)
+    assert s["lag_ms"]["max"] <= 4 * 20.0 + 5.0 + 2 * worst_update_ms
+    assert gnn.graph.num_live <= 30_000
+    assert res.peak_state_bytes <= gnn.bytes_bound(30_000, 4_000)
+
+
+def test_block_policy_never_drops(backend):
+    res, src, _ = _overload_run(backend, "block", rate=2e6, duration_us=60_000)
+    s = res.summary()
+    assert s["events_dropped"] == s["dropped"]["dropped_queue"] + s["dropped"]["dropped_window"]
+    assert s["dropped"]["dropped_lag"] == 0 and s["dropped"]["dropped_subsample"] == 0
+    assert s["blocked_s"] > 0  # the source had to wait
+
+
+def test_max_speed_processes_everything(backend):
+    ev = synthetic_clip(n_frames=2).events
+    gnn = IncrementalGNN(backend.gnn, 50_000)
+    res = run_realtime(ArraySource(ev), gnn, RealtimeOptions(micro_batch_us=2_000,
+                                                             head_rate_ms=None))
+    s = res.summary()
+    assert s["events_processed"] == ev.size and s["events_dropped"] == 0
+    t0, t1 = int(ev["t"][0]), int(ev["t"][-1])
+    assert s["updates"] == (t1 + 1_999) // 2_000 - t0 // 2_000
+    assert s["macs_per_event"] > 0
+
+
+def test_bad_options():
+    with pytest.raises(InputError, match="overload"):
+        RealtimeOptions(overload="panic")
+    with pytest.raises(InputError, match="micro_batch_us"):
+        RealtimeOptions(micro_batch_us=0)
+
+
+def test_cli_run_async(tiny_bundle, tmp_path, capsys):
+    import json
+
+    from eventad.cli import main
+    from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
+
+    clip = write_clip(simulate_clip(ClipOptions(scenario="normal", seed=2, n_frames=3)),
+                      tmp_path / "clip")
+    out = tmp_path / "scores.jsonl"
+    code = main(["run", str(tiny_bundle), str(clip), "--mode", "async", "--max-speed",
+                 "--head-rate-ms", "10", "--out", str(out), "--json"])
+    assert code == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["mode"] == "async" and s["frames"] == 3 and s["events_dropped"] == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == s["objects"] and {r["kind"] for r in rows} == {"frame", "inter"}
+    assert main(["run", str(tiny_bundle), str(clip), "--mode", "async",
+                 "--micro-batch-ms", "0"]) == 2
+
+
+def test_micro_batches_by_count_reach_the_same_state(backend):
+    ev = synthetic_clip(n_frames=2).events
+    states = []
+    for cap in (0, 97):
+        gnn = IncrementalGNN(backend.gnn, 50_000)
+        res = run_realtime(ArraySource(ev), gnn, RealtimeOptions(
+            micro_batch_us=20_000, micro_batch_events=cap, head_rate_ms=None))
+        states.append(gnn.stage(4))
+        n_updates = sum(u["updates"] for u in res.updates)
+        assert res.summary()["events_processed"] == ev.size
+        if cap:
+            assert all(u["events"] <= cap * u["updates"] for u in res.updates)
+            assert n_updates >= ev.size // cap
+    np.testing.assert_allclose(states[1].feats, states[0].feats, atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(states[1].pos, states[0].pos)
