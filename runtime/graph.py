@@ -7,11 +7,11 @@ Definition (DAGr, shared/reference/model.md):
 - neighbours are taken newest first, at most ``max_neighbors`` counting the self edge i -> i;
 - edges point from the older event (source) to the newer one (destination).
 
-Implementation: one pass over the events in time order (numba). Each pixel keeps a ring of its
-newest ``min(max_neighbors - 1, fifo_depth)`` events (no deeper entry can ever be selected);
-an event reads the rings of the (2r+1)^2 pixels around it newest first into a sorted top-k
-list, leaving a pixel at the time gate or as soon as its entries are older than the current
-k-th newest.
+Implementation: `search_insert`, one pass over the events in time order (numba), shared with
+the asynchronous runtime (runtime/incremental_graph.py keeps its rings between updates). Each
+pixel keeps a ring of its newest ``min(max_neighbors - 1, fifo_depth)`` events (no deeper entry
+can ever be selected); an event reads the rings of the (2r+1)^2 pixels around it newest first
+into a sorted top-k list.
 """
 
 from __future__ import annotations
@@ -42,15 +42,19 @@ class GraphParams:
 
 
 @numba.njit(cache=True, nogil=True)
-def _build(x, y, t, width, height, r, gate, k_max, per_pixel):  # pragma: no cover - compiled
-    n = x.shape[0]
-    ring = np.empty((width * height, per_pixel), np.int64)
-    head = np.zeros(width * height, np.int64)  # number of events pushed per pixel
-    src = np.empty(n * (k_max + 1), np.int64)
-    dst = np.empty(n * (k_max + 1), np.int64)
-    top = np.empty(k_max + 1, np.int64)  # selected neighbours, newest (largest index) first
-    m = 0
-    for i in range(n):
+def search_insert(x, y, t, seq0, tcol, base, lo, ring, head, width, height, r, gate, k_max,
+                   per_pixel, nbr):  # pragma: no cover - compiled
+    """Neighbours of new events and their insertion into the per-pixel rings (the one kernel).
+
+    New event i has sequence number seq0 + i; ``tcol[seq - base]`` is the time of a stored
+    event; events with seq < ``lo`` have expired. ``ring[pixel, :]`` holds the newest
+    ``per_pixel`` seqs of each pixel (``head[pixel]`` = events pushed). Writes
+    nbr[i, :k_max] = the newest-first neighbour seqs (-1 padded), then pushes i. Requires
+    k_max >= 1. A pixel's ring is left at the time gate, at expiry, or as soon as its entries
+    are older than the current k-th newest neighbour.
+    """
+    top = np.empty(k_max + 1, np.int64)
+    for i in range(x.shape[0]):
         xi, yi, ti = x[i], y[i], t[i]
         found = 0
         for yy in range(max(yi - r, 0), min(yi + r + 1, height)):
@@ -58,14 +62,13 @@ def _build(x, y, t, width, height, r, gate, k_max, per_pixel):  # pragma: no cov
                 q = yy * width + xx
                 c = min(head[q], per_pixel)
                 slot = (head[q] - 1) % per_pixel if c > 0 else 0
-                for _ in range(c):  # this pixel's ring, newest first
+                for _ in range(c):  # newest first
                     j = ring[q, slot]
                     slot = slot - 1 if slot > 0 else per_pixel - 1
-                    if ti - t[j] > gate:
-                        break  # older entries of this pixel are outside the gate too
+                    if j < lo or ti - tcol[j - base] > gate:
+                        break  # older entries are expired / outside the gate too
                     if found == k_max and j < top[k_max - 1]:
-                        break  # older entries of this pixel cannot enter the top k either
-                    # insert j into the descending top list
+                        break
                     p = found if found < k_max else k_max - 1
                     while p > 0 and top[p - 1] < j:
                         top[p] = top[p - 1]
@@ -73,18 +76,11 @@ def _build(x, y, t, width, height, r, gate, k_max, per_pixel):  # pragma: no cov
                     top[p] = j
                     if found < k_max:
                         found += 1
-        src[m] = i
-        dst[m] = i
-        m += 1
-        for k in range(found):
-            src[m] = top[k]
-            dst[m] = i
-            m += 1
-        if k_max > 0:
-            q = yi * width + xi
-            ring[q, head[q] % per_pixel] = i
-            head[q] += 1
-    return src[:m], dst[:m]
+        for k in range(k_max):
+            nbr[i, k] = top[k] if k < found else -1
+        q = yi * width + xi
+        ring[q, head[q] % per_pixel] = seq0 + i
+        head[q] += 1
 
 
 def build_event_graph(
@@ -97,8 +93,18 @@ def build_event_graph(
     edge first (src == dst), then up to ``max_neighbors - 1`` older neighbours.
     """
     k_max = params.max_neighbors - 1
-    per_pixel = max(0, min(k_max, params.fifo_depth))
-    return _build(np.ascontiguousarray(x, dtype=np.int64), np.ascontiguousarray(y, dtype=np.int64),
-                  np.ascontiguousarray(t, dtype=np.int64), int(params.width), int(params.height),
-                  int(params.radius_px), int(params.time_gate_us), int(k_max) if per_pixel else 0,
-                  int(max(per_pixel, 1)))
+    per_pixel = min(k_max, params.fifo_depth)
+    n = int(x.shape[0])
+    idx = np.arange(n, dtype=np.int64)
+    if n == 0 or per_pixel <= 0:
+        return idx, idx.copy()
+    t = np.ascontiguousarray(t, dtype=np.int64)
+    ring = np.empty((params.width * params.height, per_pixel), np.int64)
+    head = np.zeros(params.width * params.height, np.int64)
+    nbr = np.empty((n, k_max), np.int64)
+    search_insert(np.ascontiguousarray(x, dtype=np.int64), np.ascontiguousarray(y, dtype=np.int64),
+                  t, 0, t, 0, 0, ring, head, int(params.width), int(params.height),
+                  int(params.radius_px), int(params.time_gate_us), int(k_max), int(per_pixel), nbr)
+    full = np.concatenate([idx[:, None], nbr], axis=1)  # self edge first, then newest first
+    keep = full >= 0
+    return full[keep], np.repeat(idx, keep.sum(axis=1))

@@ -27,46 +27,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from eventad.runtime.errors import InputError
 from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.graph import GraphParams
-
-
-@numba.njit(cache=True, nogil=True)
-def _search_insert(x, y, t, seq0, tcol, base, lo, ring, head, width, height, r, gate, k_max,
-                   per_pixel, nbr):  # pragma: no cover - compiled
-    """For new events seq0 + i: nbr[i, :] = newest-first neighbour seqs (-1 padded); push i."""
-    top = np.empty(k_max + 1, np.int64)
-    for i in range(x.shape[0]):
-        xi, yi, ti = x[i], y[i], t[i]
-        found = 0
-        for yy in range(max(yi - r, 0), min(yi + r + 1, height)):
-            for xx in range(max(xi - r, 0), min(xi + r + 1, width)):
-                q = yy * width + xx
-                c = min(head[q], per_pixel)
-                slot = (head[q] - 1) % per_pixel if c > 0 else 0
-                for _ in range(c):  # newest first
-                    j = ring[q, slot]
-                    slot = slot - 1 if slot > 0 else per_pixel - 1
-                    if j < lo or ti - tcol[j - base] > gate:
-                        break  # older entries are expired / outside the gate too
-                    if found == k_max and j < top[k_max - 1]:
-                        break
-                    p = found if found < k_max else k_max - 1
-                    while p > 0 and top[p - 1] < j:
-                        top[p] = top[p - 1]
-                        p -= 1
-                    top[p] = j
-                    if found < k_max:
-                        found += 1
-        for k in range(k_max):
-            nbr[i, k] = top[k] if k < found else -1
-        q = yi * width + xi
-        ring[q, head[q] % per_pixel] = seq0 + i
-        head[q] += 1
+from eventad.runtime.graph import GraphParams, search_insert
 
 
 class RowStore:
@@ -224,7 +189,7 @@ class IncrementalEventGraph:
         cols["p"][rows] = events["p"]
         cols["nbr"][rows] = -1
         if self.per_pixel > 0 and self.k > 0:
-            _search_insert(x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr,
+            search_insert(x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr,
                            p.width, p.height, p.radius_px, p.time_gate_us, self.k, self.per_pixel,
                            cols["nbr"][rows])
         self.hi = start + n
