@@ -23,7 +23,7 @@ STAGE_BUNDLE_NAMES = ("conv1", "layer2", "layer3", "layer4", "layer5")
 
 def _bn_scale_shift(bn: torch.nn.BatchNorm1d) -> tuple[np.ndarray, np.ndarray]:
     s = (bn.weight / torch.sqrt(bn.running_var + bn.eps)).detach().double().numpy()
-    shift = (bn.bias.detach().double().numpy() - bn.running_mean.double().numpy() * s)
+    shift = bn.bias.detach().double().numpy() - bn.running_mean.double().numpy() * s
     return s, shift
 
 
@@ -34,8 +34,9 @@ def stage_lut_radius(cfg: ModelConfig, stage: int, max_offset: float) -> int:
 
 
 @torch.no_grad()
-def bake_graph(branch: GraphBranch, head: GraphDetHead, cfg: ModelConfig,
-               det_maps: list[tuple[int, int]]) -> tuple[dict[str, np.ndarray], dict]:
+def bake_graph(
+    branch: GraphBranch, head: GraphDetHead, cfg: ModelConfig, det_maps: list[tuple[int, int]]
+) -> tuple[dict[str, np.ndarray], dict]:
     """Arrays for graph.npz and the manifest's ``graph`` section (docs/bundle.md)."""
     w, h = cfg.sensor.width, cfg.sensor.height
     arrays: dict[str, np.ndarray] = {}
@@ -48,8 +49,10 @@ def bake_graph(branch: GraphBranch, head: GraphDetHead, cfg: ModelConfig,
         r = stage_lut_radius(cfg, i, m)
         c_in, c_out = cfg.layer_io()[i]
         mode = "lut" if (2 * r + 1) ** 2 * c_in * c_out * 4 <= cfg.graph.lut_max_bytes else "kernel"
-        blocks = {"conv_a": (layer.conv_block1.conv, layer.conv_block1.norm),
-                  "conv_b": (layer.conv_block2.conv, layer.conv_block2.norm)}
+        blocks = {
+            "conv_a": (layer.conv_block1.conv, layer.conv_block1.norm),
+            "conv_b": (layer.conv_block2.conv, layer.conv_block2.norm),
+        }
         for part, (conv, bn) in blocks.items():
             s, shift = _bn_scale_shift(bn)
             kernel = conv.weight.detach().double().numpy() * s
@@ -67,31 +70,58 @@ def bake_graph(branch: GraphBranch, head: GraphDetHead, cfg: ModelConfig,
             else:
                 arrays[f"{name}.{part}.kernel"] = kernel.astype(np.float32)
         s, shift = _bn_scale_shift(layer.conv_block2.norm_skip)
-        arrays[f"{name}.skip.weight"] = (layer.conv_block2.lin.weight.detach().double().numpy().T
-                                         * s).astype(np.float32)
+        arrays[f"{name}.skip.weight"] = (
+            layer.conv_block2.lin.weight.detach().double().numpy().T * s
+        ).astype(np.float32)
         arrays[f"{name}.skip.bias"] = shift.astype(np.float32)
         grid = grids[i]
-        layers.append({
-            "name": name, "c_in": c_in, "c_out": c_out, "convs": ["conv_a", "conv_b"], "skip": True,
-            "image_channels": cfg.graph.widths[i + 1], "max_offset": m, "lut_radius": r, "mode": mode,
-            "pool": None if grid is None else {"grid": list(grid),
-                                               "reduce": branch.pool_reduce[i]},
-        })
+        layers.append(
+            {
+                "name": name,
+                "c_in": c_in,
+                "c_out": c_out,
+                "convs": ["conv_a", "conv_b"],
+                "skip": True,
+                "image_channels": cfg.graph.widths[i + 1],
+                "max_offset": m,
+                "lut_radius": r,
+                "mode": mode,
+                "pool": None
+                if grid is None
+                else {"grid": list(grid), "reduce": branch.pool_reduce[i]},
+            }
+        )
     detection = []
     for sidx in range(2):
         lin, bn, _ = head.stems[sidx]
         s, shift = _bn_scale_shift(bn)
-        arrays[f"det{sidx}.stem.weight"] = (lin.weight.detach().double().numpy().T * s).astype(np.float32)
-        arrays[f"det{sidx}.stem.bias"] = (lin.bias.detach().double().numpy() * s + shift).astype(np.float32)
+        arrays[f"det{sidx}.stem.weight"] = (lin.weight.detach().double().numpy().T * s).astype(
+            np.float32
+        )
+        arrays[f"det{sidx}.stem.bias"] = (lin.bias.detach().double().numpy() * s + shift).astype(
+            np.float32
+        )
         arrays[f"det{sidx}.pred.weight"] = head.preds[sidx].weight.detach().numpy().T.copy()
         arrays[f"det{sidx}.pred.bias"] = head.preds[sidx].bias.detach().numpy().copy()
-        detection.append({"stage": STAGE_BUNDLE_NAMES[3 + sidx], "map": list(det_maps[sidx]),
-                          "channels": 5 + cfg.detection.num_classes})
+        detection.append(
+            {
+                "stage": STAGE_BUNDLE_NAMES[3 + sidx],
+                "map": list(det_maps[sidx]),
+                "channels": 5 + cfg.detection.num_classes,
+            }
+        )
     meta = {
-        "width": w, "height": h, "radius_px": cfg.radius_px, "time_gate_us": cfg.graph.time_gate_us,
-        "max_neighbors": cfg.graph.max_neighbors, "fifo_depth": cfg.graph.fifo_depth,
-        "window_us": cfg.graph.window_us, "time_window_us": cfg.graph.time_window_us,
-        "kernel_size": cfg.graph.kernel_size, "layers": layers, "detection": detection,
+        "width": w,
+        "height": h,
+        "radius_px": cfg.radius_px,
+        "time_gate_us": cfg.graph.time_gate_us,
+        "max_neighbors": cfg.graph.max_neighbors,
+        "fifo_depth": cfg.graph.fifo_depth,
+        "window_us": cfg.graph.window_us,
+        "time_window_us": cfg.graph.time_window_us,
+        "kernel_size": cfg.graph.kernel_size,
+        "layers": layers,
+        "detection": detection,
         "lut_max_error": max(lut_errors) if lut_errors else 0.0,
     }
     return arrays, meta

@@ -55,17 +55,26 @@ def graph_parity(model: EventADModel, network: GraphNetwork, seed: int = 0) -> f
     t_out = ref.graph(events, maps)
     n_out = network.run(events, maps)
     worst = 0.0
-    for a, b in ((n_out.scale1.feats, t_out.scale1.feats), (n_out.scale2.feats, t_out.scale2.feats),
-                 *zip(n_out.det, t_out.det)):
+    for a, b in (
+        (n_out.scale1.feats, t_out.scale1.feats),
+        (n_out.scale2.feats, t_out.scale2.feats),
+        *zip(n_out.det, t_out.det),
+    ):
         if a.shape != b.shape:
             raise ParityError(f"graph parity: shape {a.shape} vs torch {b.shape}")
         worst = max(worst, float(np.max(np.abs(a.astype(np.float64) - b), initial=0.0)))
     return worst
 
 
-def export_bundle(cfg: ModelConfig, out: str | Path, *, checkpoint: str | Path | None = None,
-                  seed: int | None = None, overwrite: bool = False,
-                  log: Callable[[str], None] = lambda s: None) -> dict:
+def export_bundle(
+    cfg: ModelConfig,
+    out: str | Path,
+    *,
+    checkpoint: str | Path | None = None,
+    seed: int | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
     """Write a bundle for ``cfg`` from ``checkpoint`` (or random init with ``seed``); returns the manifest."""
     t_start = time.perf_counter()
     model = build_model(cfg, seed=0 if seed is None else seed)
@@ -73,10 +82,16 @@ def export_bundle(cfg: ModelConfig, out: str | Path, *, checkpoint: str | Path |
     if checkpoint is not None:
         report = load_into(model, checkpoint)
         model.eval()
-        source = {"checkpoint": str(checkpoint), "sha256": sha256_file(Path(checkpoint)),
-                  "layout": report.layout, "load_report": report.to_dict()}
-        log(f"loaded {checkpoint} ({report.layout}): {len(report.matched)} matched, "
-            f"{len(report.missing)} missing, {len(report.unexpected)} unexpected")
+        source = {
+            "checkpoint": str(checkpoint),
+            "sha256": sha256_file(Path(checkpoint)),
+            "layout": report.layout,
+            "load_report": report.to_dict(),
+        }
+        log(
+            f"loaded {checkpoint} ({report.layout}): {len(report.matched)} matched, "
+            f"{len(report.missing)} missing, {len(report.unexpected)} unexpected"
+        )
     det_maps = detection_map_sizes(cfg)
     with new_bundle(out, overwrite=overwrite) as draft:
         log("exporting cnn.onnx ...")
@@ -95,32 +110,61 @@ def export_bundle(cfg: ModelConfig, out: str | Path, *, checkpoint: str | Path |
             raise ParityError(f"graph parity {g_err:.3g} > {PARITY_ATOL}")
         log(f"  graph parity {g_err:.2e}, LUT max error {graph_meta['lut_max_error']:.2e}")
         a = cfg.anomaly
-        draft.manifest.update({
-            "config": cfg.to_dict(),
-            "sensor": {"width": cfg.sensor.width, "height": cfg.sensor.height},
-            "frame": {"input": "frame", "layout": "NCHW", "color": "RGB",
-                      "height": cfg.image.input_height, "width": cfg.image.input_width,
-                      "resize": "bilinear (cv2.INTER_LINEAR)", "scale": 1 / 255,
-                      "mean": list(cfg.image.mean), "std": list(cfg.image.std)},
-            "graph": graph_meta,
-            "cnn": {"file": "cnn.onnx", "inputs": {"frame": [1, 3, cfg.image.input_height,
-                                                             cfg.image.input_width]},
-                    "outputs": cnn["shapes"], "method": cnn["method"], "opset": cnn["opset"]},
-            "head": {"file": "head.onnx",
-                     "inputs": {"object_features": ["N", cfg.object_feature_dim], "boxes": ["N", 4],
-                                "h_event": [a.event_layers, "N", a.event_hidden],
-                                "h_box": [1, "N", a.box_hidden]},
-                     "outputs": {"risk": ["N"], "logits": ["N", 2],
-                                 "h_event_out": [a.event_layers, "N", a.event_hidden],
-                                 "h_box_out": [1, "N", a.box_hidden]},
-                     "method": head["method"], "opset": head["opset"]},
-            "parity": {"cnn": cnn["max_abs_error"], "head": head["max_abs_error"],
-                       "graph": g_err, "lut": graph_meta["lut_max_error"]},
-            "macs": {"cnn_per_frame": int(cnn["macs"]), "head_per_object": int(head["macs"])},
-            "tools": {"torch": torch.__version__, "onnx": onnx.__version__,
-                      "onnxruntime": onnxruntime.__version__},
-            "source": source,
-        })
+        draft.manifest.update(
+            {
+                "config": cfg.to_dict(),
+                "sensor": {"width": cfg.sensor.width, "height": cfg.sensor.height},
+                "frame": {
+                    "input": "frame",
+                    "layout": "NCHW",
+                    "color": "RGB",
+                    "height": cfg.image.input_height,
+                    "width": cfg.image.input_width,
+                    "resize": "bilinear (cv2.INTER_LINEAR)",
+                    "scale": 1 / 255,
+                    "mean": list(cfg.image.mean),
+                    "std": list(cfg.image.std),
+                },
+                "graph": graph_meta,
+                "cnn": {
+                    "file": "cnn.onnx",
+                    "inputs": {"frame": [1, 3, cfg.image.input_height, cfg.image.input_width]},
+                    "outputs": cnn["shapes"],
+                    "method": cnn["method"],
+                    "opset": cnn["opset"],
+                },
+                "head": {
+                    "file": "head.onnx",
+                    "inputs": {
+                        "object_features": ["N", cfg.object_feature_dim],
+                        "boxes": ["N", 4],
+                        "h_event": [a.event_layers, "N", a.event_hidden],
+                        "h_box": [1, "N", a.box_hidden],
+                    },
+                    "outputs": {
+                        "risk": ["N"],
+                        "logits": ["N", 2],
+                        "h_event_out": [a.event_layers, "N", a.event_hidden],
+                        "h_box_out": [1, "N", a.box_hidden],
+                    },
+                    "method": head["method"],
+                    "opset": head["opset"],
+                },
+                "parity": {
+                    "cnn": cnn["max_abs_error"],
+                    "head": head["max_abs_error"],
+                    "graph": g_err,
+                    "lut": graph_meta["lut_max_error"],
+                },
+                "macs": {"cnn_per_frame": int(cnn["macs"]), "head_per_object": int(head["macs"])},
+                "tools": {
+                    "torch": torch.__version__,
+                    "onnx": onnx.__version__,
+                    "onnxruntime": onnxruntime.__version__,
+                },
+                "source": source,
+            }
+        )
     manifest = draft.manifest
     manifest["export_seconds"] = time.perf_counter() - t_start
     return manifest

@@ -38,8 +38,14 @@ class SplineConv(nn.Module):
         bound = 1.0 / np.sqrt(c_in * kernel_size * kernel_size)
         nn.init.uniform_(self.weight, -bound, bound)
 
-    def forward(self, x: torch.Tensor, src: torch.Tensor, dst: torch.Tensor,
-                index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        src: torch.Tensor,
+        dst: torch.Tensor,
+        index: torch.Tensor,
+        weight: torch.Tensor,
+    ) -> torch.Tensor:
         out = self.lin(x)
         if src.numel():
             kk, c_in, c_out = self.weight.shape
@@ -122,7 +128,9 @@ class GraphBranch(nn.Module):
         io = cfg.layer_io()
         for name, (c_in, c_out) in zip(STAGE_NAMES, io):
             setattr(self, name, Layer(c_in, c_out, k))
-        self.max_offsets = layer_max_offsets(cfg.sensor.width, cfg.graph.radius, cfg.graph.pool_grids)
+        self.max_offsets = layer_max_offsets(
+            cfg.sensor.width, cfg.graph.radius, cfg.graph.pool_grids
+        )
         self.pool_reduce = ["max", "max", "max", "mean"]
 
     def stage_inputs(self, graphs: list[StageGraph]) -> list[tuple[torch.Tensor, ...]]:
@@ -132,13 +140,22 @@ class GraphBranch(nn.Module):
         for g, m in zip(graphs, self.max_offsets):
             dx = g.pos[g.src, 0] - g.pos[g.dst, 0]
             dy = g.pos[g.src, 1] - g.pos[g.dst, 1]
-            index, weight = spline_basis(edge_attributes(dx, dy, w, h, m), self.cfg.graph.kernel_size)
-            out.append((torch.from_numpy(g.src), torch.from_numpy(g.dst), torch.from_numpy(index),
-                        torch.from_numpy(weight).float()))
+            index, weight = spline_basis(
+                edge_attributes(dx, dy, w, h, m), self.cfg.graph.kernel_size
+            )
+            out.append(
+                (
+                    torch.from_numpy(g.src),
+                    torch.from_numpy(g.dst),
+                    torch.from_numpy(index),
+                    torch.from_numpy(weight).float(),
+                )
+            )
         return out
 
-    def forward(self, polarity: torch.Tensor, graphs: list[StageGraph],
-                fusion_maps: list[torch.Tensor]) -> list[torch.Tensor]:
+    def forward(
+        self, polarity: torch.Tensor, graphs: list[StageGraph], fusion_maps: list[torch.Tensor]
+    ) -> list[torch.Tensor]:
         """polarity [N_events] float; fusion_maps: 5 x [1, C_l, h_l, w_l]. Returns each stage's output."""
         w, h = self.cfg.sensor.width, self.cfg.sensor.height
         inputs = self.stage_inputs(graphs)
@@ -167,13 +184,29 @@ class GraphDetHead(nn.Module):
         super().__init__()
         d = cfg.detection
         c = cfg.graph.widths[-1]
-        self.stems = nn.ModuleList(
-            nn.Sequential(nn.Linear(cfg.graph.widths[i], d.graph_width), nn.BatchNorm1d(d.graph_width),
-                          nn.SiLU()) for i in (4, 5)) if c else None
+        self.stems = (
+            nn.ModuleList(
+                nn.Sequential(
+                    nn.Linear(cfg.graph.widths[i], d.graph_width),
+                    nn.BatchNorm1d(d.graph_width),
+                    nn.SiLU(),
+                )
+                for i in (4, 5)
+            )
+            if c
+            else None
+        )
         self.preds = nn.ModuleList(nn.Linear(d.graph_width, 5 + d.num_classes) for _ in range(2))
 
-    def forward(self, feats: torch.Tensor, pos: np.ndarray, scale: int, hw: tuple[int, int],
-                width: int, height: int) -> torch.Tensor:
+    def forward(
+        self,
+        feats: torch.Tensor,
+        pos: np.ndarray,
+        scale: int,
+        hw: tuple[int, int],
+        width: int,
+        height: int,
+    ) -> torch.Tensor:
         """Dense map [5 + nc, h, w] of the scatter-mean of node predictions."""
         hh, ww = hw
         c = self.preds[scale].out_features

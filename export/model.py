@@ -1,9 +1,9 @@
 """The whole EventAD reference network in torch, and a backend running it in the runtime's loop.
 
-    image       ImageBranch   ResNet -> 5 fusion maps (1x1 convs) + YOLOX CNN head (layer3/4)
-    graph       GraphBranch   spline-conv layers over the event graph, image features sampled in
-    graph_head  GraphDetHead  per-node YOLOX-style head on stage 4/5, added to the CNN head maps
-    anomaly     AnomalyHead   per-object GRUs, attention over objects, fusion MLP -> risk
+image       ImageBranch   ResNet -> 5 fusion maps (1x1 convs) + YOLOX CNN head (layer3/4)
+graph       GraphBranch   spline-conv layers over the event graph, image features sampled in
+graph_head  GraphDetHead  per-node YOLOX-style head on stage 4/5, added to the CNN head maps
+anomaly     AnomalyHead   per-object GRUs, attention over objects, fusion MLP -> risk
 """
 
 from __future__ import annotations
@@ -76,12 +76,25 @@ class TorchBackend:
         maps = [torch.from_numpy(np.ascontiguousarray(m))[None] for m in fusion_maps]
         outs = self.model.graph(torch.from_numpy(events["p"].astype(np.float32)), graphs, maps)
         states = [GraphState(g.pos, o.numpy(), g.src, g.dst) for g, o in zip(graphs, outs)]
-        det = [self.model.graph_head(outs[3 + s], graphs[3 + s].pos, s, self.det_maps[s],
-                                     cfg.sensor.width, cfg.sensor.height).numpy() for s in range(2)]
+        det = [
+            self.model.graph_head(
+                outs[3 + s],
+                graphs[3 + s].pos,
+                s,
+                self.det_maps[s],
+                cfg.sensor.width,
+                cfg.sensor.height,
+            ).numpy()
+            for s in range(2)
+        ]
         return GraphOutput(states[3], states[4], det, {"events": int(events.shape[0])})
 
     @torch.no_grad()
     def head(self, feats, boxes, h_event, h_box):
-        risk, _, he, hb = self.model.anomaly(torch.from_numpy(feats), torch.from_numpy(boxes),
-                                             torch.from_numpy(h_event), torch.from_numpy(h_box))
+        risk, _, he, hb = self.model.anomaly(
+            torch.from_numpy(feats),
+            torch.from_numpy(boxes),
+            torch.from_numpy(h_event),
+            torch.from_numpy(h_box),
+        )
         return risk.numpy(), he.numpy(), hb.numpy()

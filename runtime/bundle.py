@@ -33,8 +33,21 @@ FORMAT = "eventad-bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 REQUIRED_FILES = ("cnn.onnx", "head.onnx", "graph.npz")
-REQUIRED_KEYS = ("format", "format_version", "config", "files", "precision", "graph", "frame",
-                 "sensor", "cnn", "head", "parity", "macs", "tools")
+REQUIRED_KEYS = (
+    "format",
+    "format_version",
+    "config",
+    "files",
+    "precision",
+    "graph",
+    "frame",
+    "sensor",
+    "cnn",
+    "head",
+    "parity",
+    "macs",
+    "tools",
+)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -81,7 +94,9 @@ class Bundle:
         try:
             return GraphNetwork.from_arrays(arrays, self.manifest["graph"])
         except KeyError as exc:
-            raise InputError(self.file("graph.npz"), "missing array", field=str(exc.args[0])) from None
+            raise InputError(
+                self.file("graph.npz"), "missing array", field=str(exc.args[0])
+            ) from None
 
 
 def load_bundle(path: str | Path, *, verify: bool = True) -> Bundle:
@@ -102,10 +117,17 @@ def load_bundle(path: str | Path, *, verify: bool = True) -> Bundle:
         if key not in manifest:
             raise InputError(mpath, "missing key", field=key)
     if manifest["format"] != FORMAT:
-        raise InputError(mpath, "", field="format", expected=repr(FORMAT), got=repr(manifest["format"]))
+        raise InputError(
+            mpath, "", field="format", expected=repr(FORMAT), got=repr(manifest["format"])
+        )
     if manifest["format_version"] != FORMAT_VERSION:
-        raise InputError(mpath, "unsupported bundle version", field="format_version",
-                         expected=str(FORMAT_VERSION), got=manifest["format_version"])
+        raise InputError(
+            mpath,
+            "unsupported bundle version",
+            field="format_version",
+            expected=str(FORMAT_VERSION),
+            got=manifest["format_version"],
+        )
     files = manifest["files"]
     for name in REQUIRED_FILES:
         if name not in files:
@@ -117,12 +139,22 @@ def load_bundle(path: str | Path, *, verify: bool = True) -> Bundle:
                 raise InputError(fpath, "listed in the manifest but missing")
             size = fpath.stat().st_size
             if size != entry["size"]:
-                raise ChecksumError(fpath, "size differs from the manifest", field="size",
-                                    expected=str(entry["size"]), got=size)
+                raise ChecksumError(
+                    fpath,
+                    "size differs from the manifest",
+                    field="size",
+                    expected=str(entry["size"]),
+                    got=size,
+                )
             digest = sha256_file(fpath)
             if digest != entry["sha256"]:
-                raise ChecksumError(fpath, "checksum mismatch (file changed or corrupted)",
-                                    field="sha256", expected=entry["sha256"], got=digest)
+                raise ChecksumError(
+                    fpath,
+                    "checksum mismatch (file changed or corrupted)",
+                    field="sha256",
+                    expected=entry["sha256"],
+                    got=digest,
+                )
     return Bundle(path, manifest)
 
 
@@ -148,11 +180,13 @@ class BundleDraft:
             files[name] = {"sha256": sha256_file(fpath), "size": fpath.stat().st_size}
         self.manifest["files"] = files
         self.manifest["precision"] = dict(self.precision)
-        self.manifest.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        self.manifest.setdefault("created", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
         tools = self.manifest.setdefault("tools", {})
         tools.setdefault("eventad", __version__)
         tools.setdefault("numpy", np.__version__)
-        (self.dir / MANIFEST).write_text(json.dumps(self.manifest, indent=2, sort_keys=False) + "\n")
+        (self.dir / MANIFEST).write_text(
+            json.dumps(self.manifest, indent=2, sort_keys=False) + "\n"
+        )
         return self.manifest
 
 

@@ -143,7 +143,9 @@ def _coerce(value: Any, hint: Any, source: str, key: str) -> Any:
             raise InputError(
                 source, "", field=key, expected=f"a list of {len(args)}", got=len(value)
             )
-        return tuple(_coerce(v, a, source, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(
+            _coerce(v, a, source, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args))
+        )
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise InputError(source, "", field=key, expected="a number", got=repr(value))
@@ -181,7 +183,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> ModelConfi
     allowed = {"name", *_SECTIONS}
     unknown = sorted(set(data) - allowed)
     if unknown:
-        raise InputError(source, f"unknown key (known: {', '.join(sorted(allowed))})", field=unknown[0])
+        raise InputError(
+            source, f"unknown key (known: {', '.join(sorted(allowed))})", field=unknown[0]
+        )
     for key in allowed:
         if key not in data:
             raise InputError(source, "missing key", field=key)
@@ -213,10 +217,14 @@ def _check_values(cfg: ModelConfig, source: str) -> None:
         raise bad("graph.fifo_depth", ">= 1", g.fifo_depth)
     if not 0 < g.radius < 1:
         raise bad("graph.radius", "0 < radius < 1", g.radius)
-    for key, v in (("sensor.width", cfg.sensor.width), ("sensor.height", cfg.sensor.height),
-                   ("image.input_height", cfg.image.input_height),
-                   ("image.input_width", cfg.image.input_width),
-                   ("graph.window_us", g.window_us), ("graph.time_window_us", g.time_window_us)):
+    for key, v in (
+        ("sensor.width", cfg.sensor.width),
+        ("sensor.height", cfg.sensor.height),
+        ("image.input_height", cfg.image.input_height),
+        ("image.input_width", cfg.image.input_width),
+        ("graph.window_us", g.window_us),
+        ("graph.time_window_us", g.time_window_us),
+    ):
         if v <= 0:
             raise bad(key, "> 0", v)
     for key in ("image.input_height", "image.input_width"):

@@ -67,18 +67,26 @@ def validate_events(
     bad = np.flatnonzero((events["p"] != 1) & (events["p"] != -1))
     if bad.size:
         i = int(bad[0])
-        raise InputError(source, f"event {i}", field="p", expected="-1 or +1", got=int(events["p"][i]))
+        raise InputError(
+            source, f"event {i}", field="p", expected="-1 or +1", got=int(events["p"][i])
+        )
     t = events["t"]
     if t_previous is not None and t[0] < t_previous:
         raise InputError(
-            source, "timestamps go backwards at the start of a slice", field="t",
-            expected=f">= {t_previous}", got=int(t[0]),
+            source,
+            "timestamps go backwards at the start of a slice",
+            field="t",
+            expected=f">= {t_previous}",
+            got=int(t[0]),
         )
     bad = np.flatnonzero(np.diff(t) < 0)
     if bad.size:
         i = int(bad[0]) + 1
         raise InputError(
-            source, f"timestamps not sorted at event {i}", field="t",
-            expected=f">= {int(t[i - 1])}", got=int(t[i]),
+            source,
+            f"timestamps not sorted at event {i}",
+            field="t",
+            expected=f">= {int(t[i - 1])}",
+            got=int(t[i]),
         )
     return events

@@ -72,8 +72,9 @@ class StageGraph:
     pool: PoolResult | None
 
 
-def build_structure(events: np.ndarray, params: GraphParams,
-                    pool_grids: list[tuple[int, int] | None]) -> list[StageGraph]:
+def build_structure(
+    events: np.ndarray, params: GraphParams, pool_grids: list[tuple[int, int] | None]
+) -> list[StageGraph]:
     """The graph of every stage for a window of events: event graph, then pooled graphs.
 
     Depends on events only (not on features), so the torch reference and the numpy runtime share
@@ -83,7 +84,9 @@ def build_structure(events: np.ndarray, params: GraphParams,
     src, dst = build_event_graph(events["x"], events["y"], events["t"], params)
     stages = []
     for grid in pool_grids:
-        pool = None if grid is None else voxel_pool(pos, src, dst, grid, params.width, params.height)
+        pool = (
+            None if grid is None else voxel_pool(pos, src, dst, grid, params.width, params.height)
+        )
         stages.append(StageGraph(pos, src, dst, pool))
         if pool is None:
             break
@@ -111,19 +114,30 @@ class GraphOutput:
     counts: dict[str, int] = field(default_factory=dict)
 
 
-def edge_terms(pos: np.ndarray, src: np.ndarray, dst: np.ndarray, w: SplineWeights,
-               width: int, height: int):
+def edge_terms(
+    pos: np.ndarray, src: np.ndarray, dst: np.ndarray, w: SplineWeights, width: int, height: int
+):
     """What a stage's convs need per edge: LUT rows (mode "lut") or (basis index, weight)."""
     dx = pos[src, 0] - pos[dst, 0]
     dy = pos[src, 1] - pos[dst, 1]
     if w.mode == "lut":
         return lut_index(dx, dy, w.radius)
-    index, weight = spline_basis(edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size)
+    index, weight = spline_basis(
+        edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size
+    )
     return index, weight.astype(np.float32)
 
 
-def spline_conv(x: np.ndarray, pos: np.ndarray, src: np.ndarray, dst: np.ndarray,
-                w: SplineWeights, width: int, height: int, terms=None) -> np.ndarray:
+def spline_conv(
+    x: np.ndarray,
+    pos: np.ndarray,
+    src: np.ndarray,
+    dst: np.ndarray,
+    w: SplineWeights,
+    width: int,
+    height: int,
+    terms=None,
+) -> np.ndarray:
     """S(x) for node features x [N, C_in] on edges src -> dst; returns [N, C_out] float32.
 
     ``terms``: `edge_terms` of this graph, shared by the convs of a stage (computed if None).
@@ -175,8 +189,13 @@ def _silu(a: np.ndarray) -> np.ndarray:
 class GraphNetwork:
     """The numpy graph branch of a bundle."""
 
-    def __init__(self, stages: list[Stage], det_heads: list[DetHead], params: GraphParams,
-                 det_maps: list[tuple[int, int]]) -> None:
+    def __init__(
+        self,
+        stages: list[Stage],
+        det_heads: list[DetHead],
+        params: GraphParams,
+        det_maps: list[tuple[int, int]],
+    ) -> None:
         self.stages = stages
         self.det_heads = det_heads
         self.params = params
@@ -198,23 +217,50 @@ class GraphNetwork:
                 if mode == "lut":
                     r = int(layer["lut_radius"])
                     table = table.reshape((2 * r + 1) ** 2, table.shape[-2], table.shape[-1])
-                return SplineWeights(arrays[f"{name}.{part}.root"], arrays[f"{name}.{part}.bias"],
-                                     mode, table, int(layer["lut_radius"]),
-                                     float(layer["max_offset"]), k)
+                return SplineWeights(
+                    arrays[f"{name}.{part}.root"],
+                    arrays[f"{name}.{part}.bias"],
+                    mode,
+                    table,
+                    int(layer["lut_radius"]),
+                    float(layer["max_offset"]),
+                    k,
+                )
 
             pool = layer.get("pool")
-            skip = (int8.linear(arrays, layer, "skip") if int8.is_int8(layer, "skip")
-                    else arrays[f"{name}.skip.weight"])
-            stages.append(Stage(name, conv("conv_a"), conv("conv_b"), skip,
-                                arrays[f"{name}.skip.bias"],
-                                tuple(pool["grid"]) if pool else None,
-                                pool["reduce"] if pool else None))
-        heads = [DetHead(arrays[f"det{s}.stem.weight"], arrays[f"det{s}.stem.bias"],
-                         arrays[f"det{s}.pred.weight"], arrays[f"det{s}.pred.bias"])
-                 for s in range(len(meta["detection"]))]
-        params = GraphParams(int(meta["width"]), int(meta["height"]), int(meta["radius_px"]),
-                             int(meta["time_gate_us"]), int(meta["max_neighbors"]),
-                             int(meta["fifo_depth"]))
+            skip = (
+                int8.linear(arrays, layer, "skip")
+                if int8.is_int8(layer, "skip")
+                else arrays[f"{name}.skip.weight"]
+            )
+            stages.append(
+                Stage(
+                    name,
+                    conv("conv_a"),
+                    conv("conv_b"),
+                    skip,
+                    arrays[f"{name}.skip.bias"],
+                    tuple(pool["grid"]) if pool else None,
+                    pool["reduce"] if pool else None,
+                )
+            )
+        heads = [
+            DetHead(
+                arrays[f"det{s}.stem.weight"],
+                arrays[f"det{s}.stem.bias"],
+                arrays[f"det{s}.pred.weight"],
+                arrays[f"det{s}.pred.bias"],
+            )
+            for s in range(len(meta["detection"]))
+        ]
+        params = GraphParams(
+            int(meta["width"]),
+            int(meta["height"]),
+            int(meta["radius_px"]),
+            int(meta["time_gate_us"]),
+            int(meta["max_neighbors"]),
+            int(meta["fifo_depth"]),
+        )
         maps = [tuple(d["map"]) for d in meta["detection"]]
         return cls(stages, heads, params, maps)
 
@@ -226,8 +272,12 @@ class GraphNetwork:
         """The per-stage graphs of a window (see `build_structure`)."""
         return build_structure(events, self.params, self.pool_grids)
 
-    def run(self, events: np.ndarray, fusion_maps: list[np.ndarray],
-            structure: list[StageGraph] | None = None) -> GraphOutput:
+    def run(
+        self,
+        events: np.ndarray,
+        fusion_maps: list[np.ndarray],
+        structure: list[StageGraph] | None = None,
+    ) -> GraphOutput:
         """Process one window of events (EVENT_DTYPE) with the 5 fusion maps [C_l, h_l, w_l]."""
         p = self.params
         w_, h_ = p.width, p.height
@@ -235,28 +285,41 @@ class GraphNetwork:
         counts = {"events": int(events.shape[0])}
         pos = graphs[0].pos
         x = np.concatenate(
-            [events["p"].astype(np.float32)[:, None],
-             bilinear_sample(fusion_maps[0], pos[:, 0], pos[:, 1], w_, h_)], axis=1)
+            [
+                events["p"].astype(np.float32)[:, None],
+                bilinear_sample(fusion_maps[0], pos[:, 0], pos[:, 1], w_, h_),
+            ],
+            axis=1,
+        )
         outputs: list[GraphState] = []
         for i, (st, g) in enumerate(zip(self.stages, graphs)):
             pos, src, dst = g.pos, g.src, g.dst
             counts[f"nodes.{st.name}"] = int(pos.shape[0])
             counts[f"edges.{st.name}"] = int(src.shape[0])
             xin = np.concatenate([x, normalised_positions(pos[:, 0], pos[:, 1], w_, h_)], axis=1)
-            terms = (edge_terms(pos, src, dst, st.conv_a, w_, h_)
-                     if isinstance(st.conv_a, SplineWeights) else None)
+            terms = (
+                edge_terms(pos, src, dst, st.conv_a, w_, h_)
+                if isinstance(st.conv_a, SplineWeights)
+                else None
+            )
             h = _relu(spline_conv(xin, pos, src, dst, st.conv_a, w_, h_, terms))
-            out = _relu(spline_conv(h, pos, src, dst, st.conv_b, w_, h_, terms)
-                        + xin @ st.skip_weight + st.skip_bias).astype(np.float32)
+            out = _relu(
+                spline_conv(h, pos, src, dst, st.conv_b, w_, h_, terms)
+                + xin @ st.skip_weight
+                + st.skip_bias
+            ).astype(np.float32)
             outputs.append(GraphState(pos, out, src, dst))
             if g.pool is None:
                 break
             x = np.concatenate(
-                [out, bilinear_sample(fusion_maps[i + 1], pos[:, 0], pos[:, 1], w_, h_)], axis=1)
+                [out, bilinear_sample(fusion_maps[i + 1], pos[:, 0], pos[:, 1], w_, h_)], axis=1
+            )
             x = reduce_features(x, g.pool, st.pool_reduce)
         scale1, scale2 = outputs[3], outputs[4]
-        det = [self._det_map(s, head, hw) for s, head, hw in
-               zip((scale1, scale2), self.det_heads, self.det_maps)]
+        det = [
+            self._det_map(s, head, hw)
+            for s, head, hw in zip((scale1, scale2), self.det_heads, self.det_maps)
+        ]
         return GraphOutput(scale1, scale2, det, counts)
 
     def _det_map(self, state: GraphState, head: DetHead, hw: tuple[int, int]) -> np.ndarray:
@@ -266,8 +329,13 @@ class GraphNetwork:
         out = np.zeros((c, hh * ww), dtype=np.float64)
         if state.pos.shape[0] == 0:
             return out.reshape(c, hh, ww).astype(np.float32)
-        y = _silu(state.feats @ head.stem_weight + head.stem_bias) @ head.pred_weight + head.pred_bias
-        cell = (state.pos[:, 1] * hh // self.params.height) * ww + state.pos[:, 0] * ww // self.params.width
+        y = (
+            _silu(state.feats @ head.stem_weight + head.stem_bias) @ head.pred_weight
+            + head.pred_bias
+        )
+        cell = (state.pos[:, 1] * hh // self.params.height) * ww + state.pos[
+            :, 0
+        ] * ww // self.params.width
         np.add.at(out.T, cell, y)
         n = np.bincount(cell, minlength=hh * ww)
         out /= np.maximum(n, 1)[None, :]

@@ -40,8 +40,9 @@ class Backend(Protocol):
     def graph(self, events: np.ndarray, fusion_maps: list[np.ndarray]) -> GraphOutput:
         """Events of a window -> graph outputs."""
 
-    def head(self, feats: np.ndarray, boxes: np.ndarray, h_event: np.ndarray,
-             h_box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def head(
+        self, feats: np.ndarray, boxes: np.ndarray, h_event: np.ndarray, h_box: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One anomaly-head step: risk [N], h_event' [L, N, He], h_box' [1, N, Hb]."""
 
 
@@ -71,12 +72,24 @@ class ClipResult:
     def summary(self) -> dict:
         """events_per_s, frames_per_s and latency_ms {stage: {p50, p99, mean}}."""
         n = len(self.frames)
-        lat = {s: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-                   "mean": float(np.mean(v))} for s, v in self.latency_ms.items() if v}
-        return {"frames": n, "objects": len(self.rows), "events": self.events,
-                "wall_s": self.wall_s,
-                "events_per_s": self.events / self.wall_s if self.wall_s else 0.0,
-                "frames_per_s": n / self.wall_s if self.wall_s else 0.0, "latency_ms": lat}
+        lat = {
+            s: {
+                "p50": float(np.percentile(v, 50)),
+                "p99": float(np.percentile(v, 99)),
+                "mean": float(np.mean(v)),
+            }
+            for s, v in self.latency_ms.items()
+            if v
+        }
+        return {
+            "frames": n,
+            "objects": len(self.rows),
+            "events": self.events,
+            "wall_s": self.wall_s,
+            "events_per_s": self.events / self.wall_s if self.wall_s else 0.0,
+            "frames_per_s": n / self.wall_s if self.wall_s else 0.0,
+            "latency_ms": lat,
+        }
 
     def write_jsonl(self, path: str | Path) -> None:
         """Per-object per-frame scores as JSON lines (t_us, frame, track_id, box, score)."""
@@ -85,8 +98,14 @@ class ClipResult:
                 fh.write(json.dumps(row) + "\n")
 
 
-def run_clip(clip: ClipSource, backend: Backend, cfg: ModelConfig, *,
-             progress: Callable[[int, int], None] | None = None, decode: bool = True) -> ClipResult:
+def run_clip(
+    clip: ClipSource,
+    backend: Backend,
+    cfg: ModelConfig,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    decode: bool = True,
+) -> ClipResult:
     """Run the loop over every frame of ``clip``; see the module docstring."""
     res = ClipResult()
     g, img, a = cfg.graph, cfg.image, cfg.anomaly
@@ -118,25 +137,49 @@ def run_clip(clip: ClipSource, backend: Backend, cfg: ModelConfig, *,
         t4 = time.perf_counter()
         risk = np.zeros(0, np.float32)
         if len(ids):
-            he = np.concatenate([states.get(int(k), (zero_event, zero_box))[0] for k in ids], axis=1)
-            hb = np.concatenate([states.get(int(k), (zero_event, zero_box))[1] for k in ids], axis=1)
+            he = np.concatenate(
+                [states.get(int(k), (zero_event, zero_box))[0] for k in ids], axis=1
+            )
+            hb = np.concatenate(
+                [states.get(int(k), (zero_event, zero_box))[1] for k in ids], axis=1
+            )
             risk, he, hb = backend.head(feats, normalised_boxes(boxes, width, height), he, hb)
             for j, k in enumerate(ids):
-                states[int(k)] = (he[:, j:j + 1], hb[:, j:j + 1])
+                states[int(k)] = (he[:, j : j + 1], hb[:, j : j + 1])
         t5 = time.perf_counter()
         n_det = 0
         if decode:
             det = decode_detections([c + gm for c, gm in zip(det_cnn, gout.det)], width, height)
             n_det = int(det.shape[0])
         for j, k in enumerate(ids):
-            res.rows.append({"t_us": int(t_frame), "frame": i, "track_id": int(k),
-                             "box": [round(float(v), 3) for v in boxes[j]],
-                             "score": float(risk[j])})
-        res.frames.append({"frame": i, "t_us": int(t_frame), "events": int(window.shape[0]),
-                           "objects": len(ids), "detections": n_det, "counts": gout.counts})
+            res.rows.append(
+                {
+                    "t_us": int(t_frame),
+                    "frame": i,
+                    "track_id": int(k),
+                    "box": [round(float(v), 3) for v in boxes[j]],
+                    "score": float(risk[j]),
+                }
+            )
+        res.frames.append(
+            {
+                "frame": i,
+                "t_us": int(t_frame),
+                "events": int(window.shape[0]),
+                "objects": len(ids),
+                "detections": n_det,
+                "counts": gout.counts,
+            }
+        )
         res.events += int(window.shape[0])
-        lat.update(preprocess=t1 - t0, cnn=t2 - t1, graph=t3 - t2, objects=t4 - t3, head=t5 - t4,
-                   total=time.perf_counter() - t0)
+        lat.update(
+            preprocess=t1 - t0,
+            cnn=t2 - t1,
+            graph=t3 - t2,
+            objects=t4 - t3,
+            head=t5 - t4,
+            total=time.perf_counter() - t0,
+        )
         for s, v in lat.items():
             res.latency_ms[s].append(v * 1e3)
         if progress:
@@ -173,5 +216,6 @@ class OnnxBackend:
     def head(self, feats, boxes, h_event, h_box):
         risk, _logits, he, hb = self.head_sess.run(
             ["risk", "logits", "h_event_out", "h_box_out"],
-            {"object_features": feats, "boxes": boxes, "h_event": h_event, "h_box": h_box})
+            {"object_features": feats, "boxes": boxes, "h_event": h_event, "h_box": h_box},
+        )
         return risk, he, hb

@@ -32,7 +32,12 @@ class PoolResult:
 
 
 def voxel_pool(
-    pos: np.ndarray, src: np.ndarray, dst: np.ndarray, grid: tuple[int, int], width: int, height: int
+    pos: np.ndarray,
+    src: np.ndarray,
+    dst: np.ndarray,
+    grid: tuple[int, int],
+    width: int,
+    height: int,
 ) -> PoolResult:
     """Pool nodes at integer pixel positions ``pos`` [N, 2] on a (gx, gy) voxel grid."""
     gx, gy = int(grid[0]), int(grid[1])

@@ -9,8 +9,7 @@ import cv2
 import numpy as np
 
 
-def preprocess_frame(rgb: np.ndarray, input_height: int, input_width: int,
-                     mean, std) -> np.ndarray:
+def preprocess_frame(rgb: np.ndarray, input_height: int, input_width: int, mean, std) -> np.ndarray:
     """RGB uint8 [H, W, 3] -> normalised float32 [1, 3, input_height, input_width]."""
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an RGB image [H, W, 3], got shape {rgb.shape}")

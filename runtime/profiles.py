@@ -10,13 +10,12 @@ naming the file and the key (``compute[2].unit``). Missing figures are absent, n
 from __future__ import annotations
 
 import re
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from eventad.runtime.errors import InputError
 

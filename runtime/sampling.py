@@ -28,17 +28,29 @@ def _sample(fmap, x, y, sx, sy, out):  # pragma: no cover - compiled
         w10 = (1 - ax) * ay
         w11 = ax * ay
         for k in range(c):
-            out[i, k] = (fmap[k, y0, x0] * w00 + fmap[k, y0, x1] * w01
-                         + fmap[k, y1, x0] * w10 + fmap[k, y1, x1] * w11)
+            out[i, k] = (
+                fmap[k, y0, x0] * w00
+                + fmap[k, y0, x1] * w01
+                + fmap[k, y1, x0] * w10
+                + fmap[k, y1, x1] * w11
+            )
 
 
-def bilinear_sample(fmap: np.ndarray, x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.ndarray:
+def bilinear_sample(
+    fmap: np.ndarray, x: np.ndarray, y: np.ndarray, width: int, height: int
+) -> np.ndarray:
     """Sample ``fmap`` [C, h, w] at sensor pixels (x, y) [N]; returns [N, C] float32."""
     c, h, w = fmap.shape
     out = np.empty((x.shape[0], c), dtype=np.float32)
     if x.shape[0]:
-        _sample(np.ascontiguousarray(fmap, dtype=np.float32), np.asarray(x, np.float64),
-                np.asarray(y, np.float64), (w - 1) / (width - 1), (h - 1) / (height - 1), out)
+        _sample(
+            np.ascontiguousarray(fmap, dtype=np.float32),
+            np.asarray(x, np.float64),
+            np.asarray(y, np.float64),
+            (w - 1) / (width - 1),
+            (h - 1) / (height - 1),
+            out,
+        )
     return out
 
 

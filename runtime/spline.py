@@ -40,7 +40,9 @@ def saturation_radius(max_offset: float, width: int, height: int) -> int:
     return int(math.ceil(max_offset * max(width, height) - 1e-9))
 
 
-def edge_attributes(dx: np.ndarray, dy: np.ndarray, width: int, height: int, max_offset: float) -> np.ndarray:
+def edge_attributes(
+    dx: np.ndarray, dy: np.ndarray, width: int, height: int, max_offset: float
+) -> np.ndarray:
     """Pseudo-coordinates u [E, 2] in [0, 1] from integer pixel offsets src - dst (float64)."""
     ux = np.asarray(dx, dtype=np.float64) / width / (2.0 * max_offset) + 0.5
     uy = np.asarray(dy, dtype=np.float64) / height / (2.0 * max_offset) + 0.5
@@ -59,7 +61,9 @@ def spline_basis(u: np.ndarray, kernel_size: int) -> tuple[np.ndarray, np.ndarra
     f = v - i
     ix, iy = i[:, 0], i[:, 1]
     fx, fy = f[:, 0], f[:, 1]
-    index = np.stack([ix + k * iy, ix + 1 + k * iy, ix + k * (iy + 1), ix + 1 + k * (iy + 1)], axis=1)
+    index = np.stack(
+        [ix + k * iy, ix + 1 + k * iy, ix + k * (iy + 1), ix + 1 + k * (iy + 1)], axis=1
+    )
     weight = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
     return index, weight
 
@@ -107,8 +111,9 @@ def hat_basis_weight(kernel: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.einsum("ek,kio->eio", b, kernel.astype(np.float64))
 
 
-def lut_max_error(kernel: np.ndarray, lut: np.ndarray, r: int, width: int, height: int,
-                  max_offset: float) -> float:
+def lut_max_error(
+    kernel: np.ndarray, lut: np.ndarray, r: int, width: int, height: int, max_offset: float
+) -> float:
     """Max |LUT[dx, dy] - W(e(dx, dy))| over every offset in [-r, r]^2 (direct basis evaluation)."""
     dx, dy = offset_grid(r)
     direct = hat_basis_weight(kernel, edge_attributes(dx, dy, width, height, max_offset))

@@ -69,7 +69,9 @@ def test_manifest_errors(tiny_bundle, tmp_path):
     m = json.loads((b / "manifest.json").read_text())
     m["format_version"] = 99
     (b / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(InputError, match="format_version: unsupported bundle version; expected 1, got 99"):
+    with pytest.raises(
+        InputError, match="format_version: unsupported bundle version; expected 1, got 99"
+    ):
         load_bundle(b)
     (b / "manifest.json").write_text("{")
     with pytest.raises(InputError, match="manifest.json: not valid JSON"):
@@ -98,8 +100,19 @@ def test_cli_export_errors(tmp_path, capsys):
     assert "give either a CHECKPOINT or --random-init" in capsys.readouterr().err
     assert main(["export", "--config", "nope", "--random-init", "--out", str(tmp_path / "b")]) == 2
     assert "no such config file" in capsys.readouterr().err
-    assert main(["export", str(tmp_path / "missing.pt"), "--config", "tiny", "--out",
-                 str(tmp_path / "b")]) == 2
+    assert (
+        main(
+            [
+                "export",
+                str(tmp_path / "missing.pt"),
+                "--config",
+                "tiny",
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 2
+    )
     assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
 

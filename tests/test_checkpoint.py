@@ -18,13 +18,13 @@ from eventad.runtime.errors import InputError
 def dagr_name(ours: str) -> str | None:
     """Our key -> the DAGr/EventAD name, written from the layout facts (independent of map_key)."""
     if ours.startswith("image.resnet."):
-        return "backbone.net.module." + ours[len("image.resnet."):]
+        return "backbone.net.module." + ours[len("image.resnet.") :]
     if ours.startswith("image.fusion."):
-        return "backbone.net.feature_dconv." + ours[len("image.fusion."):]
+        return "backbone.net.feature_dconv." + ours[len("image.fusion.") :]
     if ours.startswith("image.head."):
-        return "head.cnn_head." + ours[len("image.head."):]
+        return "head.cnn_head." + ours[len("image.head.") :]
     if ours.startswith("graph."):
-        stage, rest = ours[len("graph."):].split(".", 1)
+        stage, rest = ours[len("graph.") :].split(".", 1)
         rest = rest.replace("norm_skip.", "norm_skip.module.")
         rest = rest.replace(".norm.", ".norm.module.")
         rest = rest.replace("conv_block2.lin.", "conv_block2.lin.mlp.")
@@ -42,26 +42,36 @@ def test_eventad_layout(paper_model, tmp_path):
     model_dict = {}
     for k, v in sd.items():
         if k.startswith("anomaly."):
-            model_dict[k[len("anomaly."):]] = v.clone() + 1.0
+            model_dict[k[len("anomaly.") :]] = v.clone() + 1.0
         elif (name := dagr_name(k)) is not None:
             model_dict["dagr_model." + name] = v.clone() + 1.0
     # facts from model.md
-    assert model_dict["dagr_model.backbone.conv_block1.conv_block1.conv.weight"].shape == (25, 19, 16)
+    assert model_dict["dagr_model.backbone.conv_block1.conv_block1.conv.weight"].shape == (
+        25,
+        19,
+        16,
+    )
     assert model_dict["gru_net_event.gru.weight_ih_l0"].shape == (768, 64)
     assert model_dict["gru_net_cor.gru.weight_ih_l0"].shape == (96, 4)
     assert model_dict["soft_attention.weight"].shape == (256, 1)
     assert model_dict["soft_attention_cor.weight"].shape == (32, 1)
     model_dict["dagr_model.backbone.net.output_dconv.0.weight"] = torch.zeros(256, 1024, 1, 1)
     path = tmp_path / "eventad.pth"
-    torch.save({"epoch": 3, "model": model_dict, "optimizer": {}, "best_auc": 0.8, "best_ap": 0.5}, path)
+    torch.save(
+        {"epoch": 3, "model": model_dict, "optimizer": {}, "best_auc": 0.8, "best_ap": 0.5}, path
+    )
     target = build_model(load_config("paper"), seed=4)
     report = load_into(target, path)
     assert report.layout == "eventad"
     assert "dagr_model.backbone.net.output_dconv.0.weight" in report.unexpected
     assert all(k.startswith("graph_head.") for k in report.missing)  # only our per-node head
     got = target.state_dict()
-    for k in ("graph.conv_block1.conv_block1.conv.weight", "anomaly.gru_net_event.gru.weight_ih_l0",
-              "image.resnet.layer1.0.conv1.weight", "graph.layer3.conv_block2.norm_skip.running_mean"):
+    for k in (
+        "graph.conv_block1.conv_block1.conv.weight",
+        "anomaly.gru_net_event.gru.weight_ih_l0",
+        "image.resnet.layer1.0.conv1.weight",
+        "graph.layer3.conv_block2.norm_skip.running_mean",
+    ):
         torch.testing.assert_close(got[k], sd[k] + 1.0)
 
 
@@ -73,14 +83,26 @@ def test_dagr_layout_prefers_ema(paper_model, tmp_path):
     assert "head.cnn_head.stems.0.conv.weight" in ema
     assert "backbone.net.module.layer1.0.conv1.weight" in ema
     path = tmp_path / "dagr.pth"
-    torch.save({"ema": ema, "ema_updates": 10, "model": {}, "optimizer": {}, "scheduler": {},
-                "epoch": 1, "args": argparse.Namespace(radius=0.01)}, path)
+    torch.save(
+        {
+            "ema": ema,
+            "ema_updates": 10,
+            "model": {},
+            "optimizer": {},
+            "scheduler": {},
+            "epoch": 1,
+            "args": argparse.Namespace(radius=0.01),
+        },
+        path,
+    )
     target = build_model(load_config("paper"), seed=4)
     report = load_into(target, path)
     assert report.layout == "dagr" and len(report.matched) == len(ema)
     assert any(k.startswith("anomaly.") for k in report.missing)
-    torch.testing.assert_close(target.state_dict()["graph.layer5.conv_block2.lin.weight"],
-                               sd["graph.layer5.conv_block2.lin.weight"] * 2)
+    torch.testing.assert_close(
+        target.state_dict()["graph.layer5.conv_block2.lin.weight"],
+        sd["graph.layer5.conv_block2.lin.weight"] * 2,
+    )
 
 
 def test_shape_mismatch_names_first_keys(paper_model, tmp_path):
@@ -123,10 +145,13 @@ def test_code_executing_pickle_is_refused(tmp_path, capsys):
     assert "this ran code" not in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("content, message", [
-    (b"not a checkpoint", "not a readable torch checkpoint"),
-    (None, "no such checkpoint file"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"not a checkpoint", "not a readable torch checkpoint"),
+        (None, "no such checkpoint file"),
+    ],
+)
 def test_bad_files(tmp_path, content, message):
     path = tmp_path / "x.pth"
     if content is not None:

@@ -7,13 +7,20 @@ import pytest
 from eventad.runtime.config import load_config
 from eventad.runtime.errors import InputError
 
-TINY_TEXT = (__import__("importlib.resources").resources.files("eventad.runtime.configs")
-             .joinpath("tiny.toml").read_text())
+TINY_TEXT = (
+    __import__("importlib.resources")
+    .resources.files("eventad.runtime.configs")
+    .joinpath("tiny.toml")
+    .read_text()
+)
 
 
 def test_paper_config_has_published_numbers():
     cfg = load_config("paper")
-    assert cfg.image.arch == "resnet50" and (cfg.image.input_height, cfg.image.input_width) == (224, 224)
+    assert cfg.image.arch == "resnet50" and (cfg.image.input_height, cfg.image.input_width) == (
+        224,
+        224,
+    )
     assert cfg.graph.widths == (1, 16, 64, 64, 64, 64)
     assert cfg.layer_io() == [(19, 16), (82, 64), (130, 64), (130, 64), (130, 64)]
     assert cfg.radius_px == 4 and cfg.graph.time_gate_us == 10_000
@@ -30,13 +37,31 @@ def test_tiny_config_graph_widths():
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda s: s.replace("radius = 0.01", "radius = 0.01\nradious = 2"), "graph.radious: unknown key"),
+        (
+            lambda s: s.replace("radius = 0.01", "radius = 0.01\nradious = 2"),
+            "graph.radious: unknown key",
+        ),
         (lambda s: s.replace("kernel_size = 5\n", ""), "graph.kernel_size: missing key"),
-        (lambda s: s.replace("kernel_size = 5", 'kernel_size = "5"'), "graph.kernel_size: expected an integer"),
-        (lambda s: s.replace('arch = "resnet18"', 'arch = "vgg"'), "image.arch: expected 'resnet18' or 'resnet50'"),
-        (lambda s: s.replace("input_height = 128", "input_height = 100"), "image.input_height: expected a multiple of 32"),
-        (lambda s: s.replace("widths = [1, 16, 64, 32, 32, 32]", "widths = [1, 16]"), "graph.widths: expected 6 widths"),
-        (lambda s: s.replace("mean = [0.485, 0.456, 0.406]", "mean = [0.5]"), "image.mean: expected a list of 3"),
+        (
+            lambda s: s.replace("kernel_size = 5", 'kernel_size = "5"'),
+            "graph.kernel_size: expected an integer",
+        ),
+        (
+            lambda s: s.replace('arch = "resnet18"', 'arch = "vgg"'),
+            "image.arch: expected 'resnet18' or 'resnet50'",
+        ),
+        (
+            lambda s: s.replace("input_height = 128", "input_height = 100"),
+            "image.input_height: expected a multiple of 32",
+        ),
+        (
+            lambda s: s.replace("widths = [1, 16, 64, 32, 32, 32]", "widths = [1, 16]"),
+            "graph.widths: expected 6 widths",
+        ),
+        (
+            lambda s: s.replace("mean = [0.485, 0.456, 0.406]", "mean = [0.5]"),
+            "image.mean: expected a list of 3",
+        ),
         (lambda s: s.replace("[anomaly]", "[anomaly]\ncolour = 1"), "anomaly.colour: unknown key"),
         (lambda s: s + "\n[extra]\nx = 1\n", "extra: unknown key"),
         (lambda s: s.replace("degree = 1", "degree = 2"), "graph.degree: expected 1"),

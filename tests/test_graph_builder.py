@@ -22,7 +22,7 @@ def brute_force_graph(x, y, t, p: GraphParams):
                 continue
             if t[i] - t[j] > p.time_gate_us:
                 continue
-            later_same_pixel = np.sum((x[j + 1:i] == x[j]) & (y[j + 1:i] == y[j]))
+            later_same_pixel = np.sum((x[j + 1 : i] == x[j]) & (y[j + 1 : i] == y[j]))
             if later_same_pixel >= p.fifo_depth:  # pushed out of the pixel's FIFO
                 continue
             src.append(j)
@@ -39,8 +39,14 @@ def test_matches_brute_force(seed):
     x = rng.integers(0, w, n)
     y = rng.integers(0, h, n)
     t = np.sort(rng.integers(0, 20_000, n))
-    p = GraphParams(w, h, int(rng.integers(1, 4)), int(rng.integers(500, 12_000)),
-                    int(rng.integers(2, 17)), int(rng.integers(1, 6)))
+    p = GraphParams(
+        w,
+        h,
+        int(rng.integers(1, 4)),
+        int(rng.integers(500, 12_000)),
+        int(rng.integers(2, 17)),
+        int(rng.integers(1, 6)),
+    )
     src, dst = build_event_graph(x, y, t, p)
     bsrc, bdst = brute_force_graph(x, y, t, p)
     np.testing.assert_array_equal(src, bsrc)

@@ -40,13 +40,25 @@ def test_lut_every_offset_every_layer(config, rng):
         kernel = rng.normal(size=(25, 3, 2))
         lut = bake_lut(kernel, r, w, h, m)
         for dx, dy in itertools.product(range(-r, r + 1), repeat=2):
-            np.testing.assert_allclose(lut[dx + r, dy + r], direct_weight(kernel, dx, dy, w, h, m),
-                                       atol=1e-12)
+            np.testing.assert_allclose(
+                lut[dx + r, dy + r], direct_weight(kernel, dx, dy, w, h, m), atol=1e-12
+            )
 
 
 def test_basis_partition_of_unity(rng):
     u = rng.uniform(0, 1, size=(1000, 2))
-    u[:10] = [[0, 0], [1, 1], [0, 1], [1, 0], [0.5, 0.5], [0.25, 0.75], [1, 0.3], [0.3, 1], [0, 0.999], [0.999, 0]]
+    u[:10] = [
+        [0, 0],
+        [1, 1],
+        [0, 1],
+        [1, 0],
+        [0.5, 0.5],
+        [0.25, 0.75],
+        [1, 0.3],
+        [0.3, 1],
+        [0, 0.999],
+        [0.999, 0],
+    ]
     index, weight = spline_basis(u, 5)
     assert index.min() >= 0 and index.max() < 25
     np.testing.assert_allclose(weight.sum(1), 1.0, atol=1e-12)
@@ -59,7 +71,10 @@ def test_clipping_beyond_radius_is_exact(rng):
     r = 32
     lut = bake_lut(kernel, r, w, h, m).reshape(-1, 2, 2)
     for dx, dy in [(40, 0), (-100, 5), (3, 90), (-33, -33)]:
-        np.testing.assert_allclose(lut[lut_index(np.array([dx]), np.array([dy]), r)[0]],
-                                   direct_weight(kernel, dx, dy, w, h, m), atol=1e-12)
+        np.testing.assert_allclose(
+            lut[lut_index(np.array([dx]), np.array([dy]), r)[0]],
+            direct_weight(kernel, dx, dy, w, h, m),
+            atol=1e-12,
+        )
     u = edge_attributes(np.array([1000]), np.array([-1000]), w, h, m)
     assert u.tolist() == [[1.0, 0.0]]

@@ -14,6 +14,10 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from sklearn.metrics import average_precision_score, roc_auc_score
+
 from eventad.runtime.errors import InputError
 from eventad.runtime.metrics import (
     MRESPONSE_THRESHOLDS,
@@ -37,9 +41,6 @@ from eventad.runtime.metrics import (
     sweep_thresholds,
     throughput,
 )
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-from sklearn.metrics import average_precision_score, roc_auc_score
 
 TOL = 1e-12
 

@@ -35,14 +35,20 @@ def test_runtime_runs_without_torch(tiny_bundle):
         print("ok")
     """)
     root = RUNTIME.parent
-    proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.strip().endswith("ok")
 
 
 def test_no_torch_import_statement_in_runtime():
-    offenders = [str(p) for p in RUNTIME.rglob("*.py")
-                 if any(line.strip().startswith(("import torch", "from torch"))
-                        for line in p.read_text().splitlines())]
+    offenders = [
+        str(p)
+        for p in RUNTIME.rglob("*.py")
+        if any(
+            line.strip().startswith(("import torch", "from torch"))
+            for line in p.read_text().splitlines()
+        )
+    ]
     assert offenders == []

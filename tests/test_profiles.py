@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import re
+import tomllib
 from importlib import resources
 
 import pytest
-import tomllib
 
 from eventad.runtime.errors import InputError
 from eventad.runtime.profiles import (

@@ -12,20 +12,42 @@ from eventad.cli import main
 
 def _make_clip(tmp_path):
     out = tmp_path / "clip"
-    assert main(["simulate", "--scenario", "normal", "--seed", "1", "--frames", "8",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            ["simulate", "--scenario", "normal", "--seed", "1", "--frames", "8", "--out", str(out)]
+        )
+        == 0
+    )
     return out
 
 
 def test_events_file_with_frames_and_boxes_equals_clip_run(tiny_bundle, tmp_path, capsys):
     clip = _make_clip(tmp_path)
     capsys.readouterr()
-    assert main(["run", str(tiny_bundle), str(clip), "--out", str(tmp_path / "a.jsonl"), "--json"]) == 0
+    assert (
+        main(["run", str(tiny_bundle), str(clip), "--out", str(tmp_path / "a.jsonl"), "--json"])
+        == 0
+    )
     a = [json.loads(x) for x in (tmp_path / "a.jsonl").read_text().splitlines()]
     # the same data as loose files: events .npz, an image folder with timestamps, tracks.npy
     shutil.copytree(clip / "images", tmp_path / "frames")
-    assert main(["run", str(tiny_bundle), str(clip / "events.npz"), "--frames", str(tmp_path / "frames"),
-                 "--boxes", str(clip / "tracks.npy"), "--out", str(tmp_path / "b.jsonl"), "--json"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                str(tiny_bundle),
+                str(clip / "events.npz"),
+                "--frames",
+                str(tmp_path / "frames"),
+                "--boxes",
+                str(clip / "tracks.npy"),
+                "--out",
+                str(tmp_path / "b.jsonl"),
+                "--json",
+            ]
+        )
+        == 0
+    )
     b = [json.loads(x) for x in (tmp_path / "b.jsonl").read_text().splitlines()]
     assert len(a) == len(b) > 0
     assert [(r["frame"], r["track_id"]) for r in a] == [(r["frame"], r["track_id"]) for r in b]

@@ -12,7 +12,9 @@ from tests.conftest import synthetic_clip
 
 
 def _scores(result):
-    return np.array([r["score"] for r in result.rows]), [(r["frame"], r["track_id"]) for r in result.rows]
+    return np.array([r["score"] for r in result.rows]), [
+        (r["frame"], r["track_id"]) for r in result.rows
+    ]
 
 
 def test_runtime_scores_equal_torch_reference(tiny_bundle):

@@ -19,7 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="tiny", help="model config (default tiny)")
     p.add_argument("--checkpoint", help="checkpoint to export (default: seeded random init)")
     p.add_argument("--seed", type=int, default=0, help="scenario and init seed (default 0)")
-    p.add_argument("--frames", type=int, default=60, help="clip length in frames (default 60 = 3 s)")
+    p.add_argument(
+        "--frames", type=int, default=60, help="clip length in frames (default 60 = 3 s)"
+    )
 
 
 def _invoke(argv: list[str]) -> dict:
@@ -38,19 +40,40 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
 
     say(f"[1/4] simulating a rush-out clip ({args.frames} frames) -> {out / 'clip'}")
-    steps["simulate"] = _invoke(["simulate", "--scenario", "rush-out", "--seed", str(args.seed),
-                                 "--frames", str(args.frames), "--out", str(out / "clip"),
-                                 "--force"])
+    steps["simulate"] = _invoke(
+        [
+            "simulate",
+            "--scenario",
+            "rush-out",
+            "--seed",
+            str(args.seed),
+            "--frames",
+            str(args.frames),
+            "--out",
+            str(out / "clip"),
+            "--force",
+        ]
+    )
     say(f"[2/4] exporting config '{args.config}' -> {out / 'bundle'}")
     src = [args.checkpoint] if args.checkpoint else ["--random-init", "--seed", str(args.seed)]
-    steps["export"] = _invoke(["export", *src, "--config", args.config, "--out",
-                               str(out / "bundle"), "--force"])
+    steps["export"] = _invoke(
+        ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"]
+    )
     say("[3/4] running the bundle over the clip (onnxruntime + numpy LUT graph layers)")
-    steps["run"] = _invoke(["run", str(out / "bundle"), str(out / "clip"), "--out",
-                            str(out / "scores.jsonl")])
+    steps["run"] = _invoke(
+        ["run", str(out / "bundle"), str(out / "clip"), "--out", str(out / "scores.jsonl")]
+    )
     say("[4/4] capacity on the chip profiles")
-    steps["profile"] = _invoke(["profile", str(out / "bundle"), "--chip", "all", "--events",
-                                str(out / "clip" / "events.npz")])
+    steps["profile"] = _invoke(
+        [
+            "profile",
+            str(out / "bundle"),
+            "--chip",
+            "all",
+            "--events",
+            str(out / "clip" / "events.npz"),
+        ]
+    )
     return {"out": str(out), "wall_s": round(time.perf_counter() - t0, 2), **steps}
 
 
@@ -61,14 +84,26 @@ def format_human(r: dict) -> str:
 
     sim = r["simulate"]
     gt = sim.get("ground_truth", {})
-    lines = [f"== clip: {sim.get('path', '')}  ({sim.get('n_events', 0)} events, {sim.get('event_rate_mev_s', 0):.2f} M ev/s, "
-             f"risky track {gt.get('risky_track_ids')}, anomaly from "
-             f"{gt.get('anomaly_start_us', 0) / 1e6:.2f} s)", "",
-             "== export", export_cmd.format_human(r["export"]), "",
-             "== run", run_cmd.format_human(r["run"]), ""]
+    lines = [
+        f"== clip: {sim.get('path', '')}  ({sim.get('n_events', 0)} events, "
+        f"{sim.get('event_rate_mev_s', 0):.2f} M ev/s, "
+        f"risky track {gt.get('risky_track_ids')}, anomaly from "
+        f"{gt.get('anomaly_start_us', 0) / 1e6:.2f} s)",
+        "",
+        "== export",
+        export_cmd.format_human(r["export"]),
+        "",
+        "== run",
+        run_cmd.format_human(r["run"]),
+        "",
+    ]
     lines += ["== scores (risky track marked *)", _score_table(r), ""]
-    lines += ["== capacity", profile_cmd.format_human(r["profile"]), "",
-              f"demo finished in {r['wall_s']:.1f} s; outputs in {r['out']}/"]
+    lines += [
+        "== capacity",
+        profile_cmd.format_human(r["profile"]),
+        "",
+        f"demo finished in {r['wall_s']:.1f} s; outputs in {r['out']}/",
+    ]
     return "\n".join(lines)
 
 
@@ -86,7 +121,9 @@ def _score_table(r: dict) -> str:
     frames = sorted(by_frame)
     for f in frames[:: max(1, len(frames) // 12)]:
         rows = by_frame[f]
-        cells = " ".join(f"{'*' if row['track_id'] in risky else ' '}{row['track_id']}:"
-                         f"{row['score']:.3f}" for row in rows)
+        cells = " ".join(
+            f"{'*' if row['track_id'] in risky else ' '}{row['track_id']}:{row['score']:.3f}"
+            for row in rows
+        )
         lines.append(f"t={rows[0]['t_us'] / 1e6:5.2f}s  {cells}")
     return "\n".join(lines) if lines else "(no tracked objects)"
