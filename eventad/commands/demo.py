@@ -17,11 +17,21 @@ HELP = "simulate a rush-out clip, export a bundle, run it and print scores, late
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", help="output folder (default ./demo-out)")
     p.add_argument("--config", default="tiny", help="model config (default tiny)")
-    p.add_argument("--checkpoint", help="checkpoint to export (default: seeded random init)")
+    p.add_argument("--checkpoint", help="checkpoint to export (default for tiny: the committed "
+                   "checkpoints/tiny.pt, trained by `eventad train`; else seeded random init)")
+    p.add_argument("--random-init", action="store_true", help="export a seeded random init instead")
     p.add_argument("--seed", type=int, default=0, help="scenario and init seed (default 0)")
     p.add_argument(
         "--frames", type=int, default=60, help="clip length in frames (default 60 = 3 s)"
     )
+
+
+def default_checkpoint(config: str) -> Path | None:
+    """The committed trained checkpoint of a built-in config, when this is a source checkout."""
+    import eventad
+
+    path = Path(eventad.__file__).resolve().parent.parent / "checkpoints" / f"{config}.pt"
+    return path if path.is_file() else None
 
 
 def _invoke(argv: list[str]) -> dict:
@@ -55,7 +65,9 @@ def run(args: argparse.Namespace) -> dict:
         ]
     )
     say(f"[2/4] exporting config '{args.config}' -> {out / 'bundle'}")
-    src = [args.checkpoint] if args.checkpoint else ["--random-init", "--seed", str(args.seed)]
+    ckpt = args.checkpoint or (None if args.random_init else default_checkpoint(args.config))
+    src = [str(ckpt)] if ckpt else ["--random-init", "--seed", str(args.seed)]
+    say(f"      model: {ckpt or f'seeded random init (seed {args.seed})'}")
     steps["export"] = _invoke(
         ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"]
     )

@@ -1,0 +1,194 @@
+"""Tests of eventad.runtime.evaluate: the runtime loop over clips -> the paper's table.
+
+The reference for every number is computed independently here: scores straight from
+`run_clip` on the same bundle, scikit-learn for AUC / AP, frames and wall time summed by hand.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sklearn.metrics import average_precision_score, roc_auc_score
+
+from eventad.runtime.bundle import load_bundle
+from eventad.runtime.errors import InputError
+from eventad.runtime.evaluate import (
+    EvaluateOptions,
+    clip_scores,
+    evaluate_bundle,
+    read_run,
+    split_paths,
+    summary_of,
+    write_run,
+)
+from eventad.runtime.metrics import EvalOptions
+from eventad.runtime.pipeline import OnnxBackend, run_clip
+from tests.conftest import synthetic_clip
+
+RISKY = 2
+
+
+class LabelledClip:
+    """A conftest synthetic clip with the `eventad.runtime.clip.Clip` extras: fps, ground
+    truth and object labels (docs/data.md rule). With ``rush``, the risky track's box grows
+    and moves fast inside the anomaly window (a learnable box signal)."""
+
+    def __init__(self, n_frames: int = 6, seed: int = 0, anomaly: bool = True,
+                 rush: bool = False, path=None) -> None:
+        self.base = synthetic_clip(n_frames=n_frames, seed=seed)
+        self.width, self.height = self.base.width, self.base.height
+        self.events = self.base.events
+        self.frame_times_us = self.base.frame_times_us
+        self.fps = 20.0
+        self.path = path
+        t = self.frame_times_us
+        mid = int(t[len(t) // 2])
+        self.ground_truth = {
+            "risky_track_ids": [RISKY] if anomaly else [],
+            "anomaly_start_us": mid if anomaly else None,
+            "anomaly_end_us": int(t[-1]) + 50_000 if anomaly else None,
+            "accident_us": int(t[-2]) if anomaly else None}
+        self.rush = rush
+
+    def frame(self, i: int) -> np.ndarray:
+        return self.base.frame(i)
+
+    def boxes_at_frame(self, i: int):
+        ids, boxes = self.base.boxes_at_frame(i)
+        boxes = boxes.copy()
+        t = int(self.frame_times_us[i])
+        start = self.ground_truth["anomaly_start_us"]
+        if self.rush and start is not None and t >= start:
+            k = int(np.flatnonzero(ids == RISKY)[0])
+            boxes[k] = [boxes[k, 0] - 10.0 * (t - start) / 50_000, 60.0, 60.0, 120.0]
+        return ids, boxes
+
+    def object_labels(self, track_ids, t_us) -> np.ndarray:
+        ids = np.asarray(track_ids, dtype=np.int64)
+        gt = self.ground_truth
+        if gt["anomaly_start_us"] is None:
+            return np.zeros(ids.shape, np.int64)
+        inside = gt["anomaly_start_us"] <= t_us < gt["anomaly_end_us"]
+        return (np.isin(ids, gt["risky_track_ids"]) & inside).astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [LabelledClip(n_frames=5, seed=0), LabelledClip(n_frames=5, seed=1, anomaly=False),
+            LabelledClip(n_frames=6, seed=2)]
+
+
+@pytest.fixture(scope="module")
+def result(tiny_bundle, clips):
+    return evaluate_bundle(tiny_bundle, None, "test", EvaluateOptions(threads=1), clips=clips)
+
+
+def test_table_keys_and_counts(result, clips):
+    for key in ("auc", "ap", "auc_frame", "mtta_s", "fps", "mresponse_s", "events_per_s"):
+        assert key in result
+    c = result["counts"]
+    assert c["n_clips"] == 3
+    assert c["n_positive_clips"] == 2
+    assert c["n_frames"] == sum(len(x.frame_times_us) for x in clips)
+    assert c["n_objects"] == 3 * c["n_frames"]  # three tracks in every frame
+    labels = [x.object_labels([1, 2, 3], int(t)) for x in clips for t in x.frame_times_us]
+    assert c["n_positive_objects"] == int(np.sum(labels))
+
+
+def test_scores_are_the_runtime_scores_and_auc_matches_sklearn(tiny_bundle, result, clips):
+    bundle = load_bundle(tiny_bundle)
+    backend = OnnxBackend(bundle, threads=1)
+    y, s = [], []
+    for clip, series in zip(clips, result["clips"], strict=True):
+        res = run_clip(clip, backend, bundle.config)
+        for row in res.rows:
+            tr = series["tracks"][str(row["track_id"])]
+            k = tr["t_us"].index(row["t_us"])
+            assert tr["score"][k] == row["score"]  # exactly as produced, run to run
+            y.append(int(clip.object_labels([row["track_id"]], row["t_us"])[0]))
+            s.append(row["score"])
+    assert result["auc"] == pytest.approx(roc_auc_score(y, s), abs=1e-12)
+    assert result["ap"] == pytest.approx(average_precision_score(y, s), abs=1e-12)
+
+
+def test_fps_is_frames_over_loop_wall_time(result):
+    series = result["clips"]
+    frames = sum(c["frames"] for c in series)
+    wall = sum(c["wall_s"] for c in series)
+    assert result["fps"] == pytest.approx(frames / wall, rel=1e-12)
+    events = sum(c["events"] for c in series)
+    assert result["events_per_s"] == pytest.approx(events / wall, rel=1e-12)
+    assert result["counts"]["n_events"] == events
+
+
+def test_latency_is_measured_per_frame(result):
+    samples = result["latency_samples_ms"]
+    n = result["counts"]["n_frames"]
+    assert all(len(samples[s]) == n for s in ("preprocess", "cnn", "graph", "head", "total"))
+    total = np.asarray(samples["total"])
+    assert np.all(total > 0)
+    assert result["latency_ms"]["total"]["p50"] == pytest.approx(np.percentile(total, 50))
+    # each clip's T_inference is that clip's mean total latency (us)
+    start = 0
+    for c in result["clips"]:
+        mine = total[start:start + c["frames"]]
+        assert c["latency_us"] == pytest.approx(mine.mean() * 1e3)
+        start += c["frames"]
+
+
+def test_clip_scores_labels_and_window(tiny_bundle, clips):
+    bundle = load_bundle(tiny_bundle)
+    clip = clips[0]
+    res = run_clip(clip, OnnxBackend(bundle, threads=1), bundle.config)
+    cs = clip_scores(clip, res, "c0")
+    gt = clip.ground_truth
+    assert cs.anomaly_start_us == gt["anomaly_start_us"]
+    assert cs.accident_us == gt["accident_us"]
+    for t, objs in zip(cs.frame_times_us, cs.objects, strict=True):
+        for tid, _, lab in objs:
+            want = int(tid == RISKY and gt["anomaly_start_us"] <= t < gt["anomaly_end_us"])
+            assert lab == want
+
+
+def test_options_forms(tiny_bundle, clips):
+    r = evaluate_bundle(tiny_bundle, None, clips=clips[:1],
+                        options={"frame_style": "dota", "sweep": False})
+    assert r["metrics"]["auc_frame_style"] == "dota"
+    assert "mtta_sweep_s" not in r["metrics"]
+    r2 = evaluate_bundle(tiny_bundle, None, clips=clips[:1],
+                         options=EvalOptions(mtta_threshold=0.9))
+    assert r2["metrics"]["mtta_threshold"] == 0.9
+    assert r2["auc"] == r["auc"]  # metric options do not change the object scores
+    with pytest.raises(InputError, match="options"):
+        evaluate_bundle(tiny_bundle, None, clips=clips, options=3)
+    with pytest.raises(InputError, match="threads"):
+        EvaluateOptions(threads=0)
+
+
+def test_run_folder_round_trip(tmp_path, result):
+    run = write_run(result, tmp_path / "run")
+    back = read_run(run)
+    assert back["auc"] == result["auc"]
+    assert back["clips"] == json.loads(json.dumps(result["clips"]))
+    assert back["latency_samples_ms"]["total"] == result["latency_samples_ms"]["total"]
+    rows = [json.loads(x) for x in (run / "scores.jsonl").read_text().splitlines()]
+    assert len(rows) == result["counts"]["n_objects"]
+    assert {r["label"] for r in rows} == {0, 1}
+    assert "clips" not in summary_of(result)
+    with pytest.raises(InputError, match="already exists"):
+        write_run(result, run)
+    with pytest.raises(InputError, match="not an evaluation run"):
+        read_run(tmp_path)
+
+
+def test_missing_split_and_dataset(tmp_path):
+    with pytest.raises(InputError):
+        split_paths(tmp_path, "test")
+    (tmp_path / "dataset.json").write_text(json.dumps(
+        {"format": "eventad-dataset", "format_version": 1, "splits": {"train": []}}))
+    with pytest.raises(InputError, match="no such split"):
+        split_paths(tmp_path, "test")
+    with pytest.raises(InputError, match="no clips"):
+        split_paths(tmp_path, "train")
