@@ -16,7 +16,6 @@ Arrays are loaded with ``allow_pickle=False``; every failure is an InputError.
 
 from __future__ import annotations
 
-import json
 import tokenize
 import zipfile
 import zlib
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from eventad.runtime.errors import InputError
+from eventad.runtime.jsonfile import read_json
 
 BOX_DTYPE = np.dtype([
     ("frame", "<i4"), ("t", "<i8"), ("track_id", "<i4"), ("x", "<f4"), ("y", "<f4"),
@@ -198,15 +198,6 @@ def _load_npy(path: Path) -> np.ndarray:
     return arr
 
 
-def _load_json(path: Path) -> Any:
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from None
-
-
 def _get(d: Any, key: str, source: Path, kind: type | tuple[type, ...], what: str) -> Any:
     if not isinstance(d, dict) or key not in d:
         raise InputError(source, "missing key", field=key, expected=what)
@@ -289,7 +280,7 @@ def annotation_from_clip_dir(path: str | Path) -> ClipAnnotation:
 
     path = Path(path)
     meta_path = path / "clip.json"
-    meta = _load_json(meta_path)
+    meta = read_json(meta_path)
     fps = float(_get(meta, "fps", meta_path, (int, float), "frames per second"))
     sensor = _get(meta, "sensor", meta_path, dict, '{"width": W, "height": H}')
     width = _get(sensor, "width", meta_path, int, "an integer")
@@ -424,7 +415,7 @@ def annotation_from_dota(objects_json: str | Path, metadata_json: str | Path | N
     the objects taking part in the anomaly); accident_us = the anomaly start time.
     """
     obj_path = Path(objects_json)
-    doc = _load_json(obj_path)
+    doc = read_json(obj_path, want_object=False)
     if not isinstance(doc, dict):
         raise InputError(obj_path, "", expected="a JSON object", got=type(doc).__name__)
     labels = _get(doc, "labels", obj_path, list, "a list of per-frame entries")
@@ -432,7 +423,7 @@ def annotation_from_dota(objects_json: str | Path, metadata_json: str | Path | N
         or obj_path.stem
     if metadata_json is not None:
         meta_path = Path(metadata_json)
-        meta_doc = _load_json(meta_path)
+        meta_doc = read_json(meta_path)
         meta = _get(meta_doc, name, meta_path, dict, f"an entry for video '{name}'")
     else:
         meta_path, meta = obj_path, doc

@@ -28,6 +28,7 @@ from eventad import __version__
 from eventad.runtime.atomic import atomic_dir
 from eventad.runtime.config import ModelConfig, config_from_dict
 from eventad.runtime.errors import ChecksumError, InputError
+from eventad.runtime.jsonfile import read_json
 
 FORMAT = "eventad-bundle"
 FORMAT_VERSION = 1
@@ -107,12 +108,7 @@ def load_bundle(path: str | Path, *, verify: bool = True) -> Bundle:
         raise InputError(path, "no such bundle folder")
     if not mpath.is_file():
         raise InputError(mpath, "missing manifest (is this a bundle written by `eventad export`?)")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(mpath, f"not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict):
-        raise InputError(mpath, "", expected="a JSON object", got=type(manifest).__name__)
+    manifest = read_json(mpath)
     for key in REQUIRED_KEYS:
         if key not in manifest:
             raise InputError(mpath, "missing key", field=key)

@@ -8,7 +8,6 @@ file and the field.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from eventad.runtime.errors import InputError
+from eventad.runtime.frames import read_timestamps
+from eventad.runtime.jsonfile import read_json
 from eventad.runtime.readers.npz import read_npz
 
 CLIP_FORMAT = "eventad-clip"
@@ -110,18 +111,6 @@ class Clip:
         return ((t >= gt["anomaly_start_us"]) & (t < gt["anomaly_end_us"])).astype(np.int64)
 
 
-def _load_json(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(path, "", expected="a JSON object", got=type(data).__name__)
-    return data
-
-
 def _field(data: dict, key: str, kinds: tuple, source: Path, prefix: str = "") -> Any:
     name = f"{prefix}{key}"
     if key not in data:
@@ -164,21 +153,10 @@ def _ground_truth(meta: dict, source: Path) -> dict[str, Any]:
 def _timestamps(path: Path, n_frames: int) -> np.ndarray:
     if not path.is_file():
         raise InputError(path, "no such file")
-    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
-    try:
-        t = np.array([int(ln) for ln in lines], dtype=np.int64)
-    except ValueError:
-        bad = next(ln for ln in lines if not ln.lstrip("-").isdigit())
-        raise InputError(path, "", field="timestamp", expected="integer microseconds",
-                         got=repr(bad)) from None
+    t = read_timestamps(path)
     if t.size != n_frames:
         raise InputError(path, "frame count does not match clip.json", field="n_frames",
                          expected=f"{n_frames} timestamps", got=t.size)
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise InputError(path, f"timestamps must increase (line {i + 1})", field="timestamp",
-                         expected=f"> {int(t[i - 1])}", got=int(t[i]))
     return t
 
 
@@ -217,7 +195,7 @@ def read_clip(path: str | Path) -> Clip:
     if not path.is_dir():
         raise InputError(path, "no such clip folder")
     meta_path = path / "clip.json"
-    meta = _load_json(meta_path)
+    meta = read_json(meta_path)
     fmt = _field(meta, "format", (str,), meta_path)
     if fmt != CLIP_FORMAT:
         raise InputError(meta_path, "", field="format", expected=repr(CLIP_FORMAT), got=repr(fmt))
@@ -256,7 +234,7 @@ def read_dataset(path: str | Path) -> dict[str, list[Path]]:
     path = Path(path)
     meta_path = path / "dataset.json" if path.is_dir() or not path.suffix else path
     root = meta_path.parent
-    meta = _load_json(meta_path)
+    meta = read_json(meta_path)
     fmt = _field(meta, "format", (str,), meta_path)
     if fmt != DATASET_FORMAT:
         raise InputError(meta_path, "", field="format", expected=repr(DATASET_FORMAT),
