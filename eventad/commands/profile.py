@@ -3,6 +3,9 @@
     eventad profile BUNDLE --chip NAME|all [--events FILE | --rate EV_PER_S] [--fps 20]
                     [--objects 10] [--precision int8|fp16|fp32] [--degree D] [--measure-graph]
     eventad profile --list
+    eventad profile calibrate --out FILE.toml [--bundle BUNDLE [--clip DIR]] [--quick]
+
+`calibrate` measures this host (runtime/calibrate.py) and writes a ``host`` profile.
 
 Without --events or --rate the paper's loads are used (~560k ev/s normal, 10M ev/s peak).
 docs/budget.md explains the model and every default.
@@ -55,6 +58,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="LUT rows from on-chip cache (default) or DRAM per message")
     parser.add_argument("--no-power-modes", action="store_true",
                         help="only the module figures, not each power mode")
+    parser.add_argument("--chart", metavar="FILE.png",
+                        help="also write a PNG: required (at sustained efficiency) vs available "
+                             "TOPS per chip at normal and p99 load")
+    cal = parser.add_argument_group("calibrate (eventad profile calibrate --out FILE)")
+    cal.add_argument("--out", metavar="FILE", help="calibrate: host profile .toml to write")
+    cal.add_argument("--bundle", dest="cal_bundle", metavar="BUNDLE",
+                     help="calibrate: also time this bundle's cnn.onnx/head.onnx and use its LUT")
+    cal.add_argument("--clip", metavar="DIR",
+                     help="calibrate (with --bundle): time the whole graph stage on one real "
+                          "window of this clip (its midpoint)")
+    cal.add_argument("--quick", action="store_true",
+                     help="calibrate: small sizes, 2 repeats (a few seconds)")
 
 
 def _load_manifest(path: str | Path) -> dict[str, Any]:
@@ -111,6 +126,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.list:
         return {"profiles": [p.summary() for p in load_all_profiles()]}
+    if args.bundle == "calibrate":
+        return run_calibrate(args)
     if args.bundle is None:
         raise InputError("BUNDLE", "a bundle folder is required (or use --list)")
     manifest = _load_manifest(args.bundle)
@@ -144,7 +161,88 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     report = budget_report(manifest, load, profiles, options, graph=graph, source=str(mpath),
                            stream=stats)
     report["bundle"] = str(args.bundle)
+    if args.chart:
+        report["chart"] = str(write_chart(report, args.chart))
     return report
+
+
+def write_chart(report: dict[str, Any], out: str | Path) -> Path:
+    """PNG (matplotlib Agg): per chip row with a figure, bars of the required peak-equivalent
+    TOPS (required / sustained efficiency) at normal and p99 load and the available TOPS; log y."""
+    path = Path(out)
+    if path.suffix.lower() != ".png":
+        raise InputError("--chart", "", expected="a .png path", got=str(out))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from eventad.runtime.atomic import atomic_path
+
+    rows = [c for c in report["chips"] if c["available_tops"] is not None]
+    if not rows:
+        raise InputError("--chart", "no chip row has a figure for this precision to chart")
+    labels = [c["name"] + (f"\n{c['power_mode']}" if c["power_mode"] else "") for c in rows]
+    x = np.arange(len(rows))
+    series = [("required, normal", [c["required_peak_tops"]["normal"] for c in rows], "#4c72b0"),
+              ("required, p99", [c["required_peak_tops"]["p99"] for c in rows], "#dd8452"),
+              ("available", [c["available_tops"] for c in rows], "#55a868")]
+    fig, ax = plt.subplots(figsize=(max(8.0, 0.55 * len(rows) + 3), 5.5))
+    for k, (name, vals, colour) in enumerate(series):
+        ax.bar(x + (k - 1) * 0.27, vals, 0.27, label=name, color=colour)
+    ax.set_yscale("log")
+    ax.set_xticks(x, labels, rotation=70, ha="right", fontsize=7)
+    ax.set_ylabel("TOPS / TFLOPS (1e12 ops/s)")
+    load = report["stream"]["load"]
+    ax.set_title(f"{report['work'].get('config', '?')}: {report['options']['precision']} dense; "
+                 f"load normal {load['normal_ev_per_s']:.3g} ev/s, p99 {load['p99_ev_per_s']:.3g}"
+                 " ev/s; required at sustained efficiency", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", which="both", alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure this host and write a host profile to ``--out`` (validated by loading it)."""
+    from eventad.runtime.calibrate import (
+        CalibrateOptions,
+        calibrate,
+        host_profile_path,
+        write_host_profile,
+    )
+    from eventad.runtime.profiles import load_profile
+
+    if not args.out:
+        raise InputError("--out", "calibrate needs --out FILE.toml")
+    host_profile_path(args.out)
+    bundle = None
+    if args.cal_bundle:
+        from eventad.runtime.bundle import load_bundle
+
+        bundle = load_bundle(args.cal_bundle)
+    window = None
+    if args.clip:
+        if bundle is None:
+            raise InputError("--clip", "only valid together with --bundle")
+        from eventad.runtime.calibrate import clip_window
+        from eventad.runtime.clip import read_clip
+
+        window = clip_window(read_clip(args.clip).events, bundle.manifest["graph"]["window_us"])
+    opts = CalibrateOptions.quick() if args.quick else CalibrateOptions()
+    meas = calibrate(opts, bundle, window)
+    path = write_host_profile(args.out, meas)
+    prof = load_profile(path)
+    return {
+        "calibrate": str(path), "profile": prof.summary(),
+        "measurements": [{"name": m.name, "work": m.work, "seconds": m.seconds,
+                          "rate_per_s": m.rate, "detail": m.detail} for m in meas],
+        "assumptions": {a.name: a.value for a in prof.assumptions},
+    }
 
 
 def _num(v: float | None, digits: int = 3) -> str:
@@ -174,6 +272,13 @@ def _format_list(result: dict[str, Any]) -> str:
 def format_human(result: dict[str, Any]) -> str:
     if "profiles" in result:
         return _format_list(result)
+    if "calibrate" in result:
+        lines = [f"wrote {result['calibrate']} ({result['profile']['display_name']})"]
+        for m in result["measurements"]:
+            unit = "GB/s" if m["name"] == "bandwidth" else "GFLOP/s"
+            lines.append(f"  {m['name']:<10} {m['rate_per_s'] / 1e9:10.4g} {unit}  {m['detail']}")
+        lines += [f"  {k} = {v:.4g}" for k, v in result["assumptions"].items()]
+        return "\n".join(lines)
     load, work, opts = result["stream"]["load"], result["work"], result["options"]
     lvl = opts["verdict_load"]
     lines = [
