@@ -183,18 +183,13 @@ class GraphDetHead(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         d = cfg.detection
-        c = cfg.graph.widths[-1]
-        self.stems = (
-            nn.ModuleList(
-                nn.Sequential(
-                    nn.Linear(cfg.graph.widths[i], d.graph_width),
-                    nn.BatchNorm1d(d.graph_width),
-                    nn.SiLU(),
-                )
-                for i in (4, 5)
+        self.stems = nn.ModuleList(
+            nn.Sequential(
+                nn.Linear(cfg.graph.widths[i], d.graph_width),
+                nn.BatchNorm1d(d.graph_width),
+                nn.SiLU(),
             )
-            if c
-            else None
+            for i in (4, 5)
         )
         self.preds = nn.ModuleList(nn.Linear(d.graph_width, 5 + d.num_classes) for _ in range(2))
 

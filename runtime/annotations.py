@@ -27,6 +27,7 @@ import numpy as np
 
 from eventad.runtime.errors import InputError
 from eventad.runtime.jsonfile import read_json
+from eventad.runtime.readers.npz import load_npy
 
 BOX_DTYPE = np.dtype([
     ("frame", "<i4"), ("t", "<i8"), ("track_id", "<i4"), ("x", "<f4"), ("y", "<f4"),
@@ -186,18 +187,6 @@ def match_frames(t_us: np.ndarray, frame_times_us: np.ndarray, source: str | Pat
     return idx.astype(np.int32)
 
 
-def _load_npy(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except _LOAD_ERRORS as exc:
-        raise InputError(path, f"not a readable .npy file ({exc})") from None
-    if not isinstance(arr, np.ndarray):
-        raise InputError(path, "", expected="a .npy array", got="an .npz archive")
-    return arr
-
-
 def _get(d: Any, key: str, source: Path, kind: type | tuple[type, ...], what: str) -> Any:
     if not isinstance(d, dict) or key not in d:
         raise InputError(source, "missing key", field=key, expected=what)
@@ -211,7 +200,7 @@ def _get(d: Any, key: str, source: Path, kind: type | tuple[type, ...], what: st
 def read_dsec_tracks(path: str | Path) -> np.ndarray:
     """DSEC ``tracks.npy`` (structured: t, x, y, w, h, class_id, class_confidence, track_id)."""
     path = Path(path)
-    arr = _load_npy(path)
+    arr = load_npy(path)
     names = arr.dtype.names or ()
     missing = [f for f in DSEC_TRACKS_FIELDS if f not in names]
     if arr.ndim != 1 or missing:

@@ -18,7 +18,7 @@ import numpy as np
 from eventad.runtime.errors import InputError
 from eventad.runtime.frames import read_timestamps
 from eventad.runtime.jsonfile import read_json
-from eventad.runtime.readers.npz import read_npz
+from eventad.runtime.readers.npz import load_npy, read_npz
 
 CLIP_FORMAT = "eventad-clip"
 DATASET_FORMAT = "eventad-dataset"
@@ -161,12 +161,7 @@ def _timestamps(path: Path, n_frames: int) -> np.ndarray:
 
 
 def _tracks(path: Path, width: int, height: int) -> np.ndarray:
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise InputError(path, f"not a readable .npy file ({exc})") from None
+    arr = load_npy(path)
     names = arr.dtype.names or ()
     missing = [n for n in TRACKS_DTYPE.names if n not in names]
     if missing or arr.ndim != 1:

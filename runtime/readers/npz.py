@@ -90,6 +90,20 @@ def _pick_key(path: Path, keys: list[str]) -> str:
                      got=f"arrays {keys}")
 
 
+def load_npy(path: str | Path) -> np.ndarray:
+    """One array from a ``.npy`` file (never unpickles); InputError if missing, corrupt or npz."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except LOAD_ERRORS as exc:
+        raise InputError(path, f"not a readable .npy file ({exc})") from None
+    if not isinstance(arr, np.ndarray):
+        raise InputError(path, "", expected="a .npy array", got="an .npz archive")
+    return arr
+
+
 def read_npz(path: str | Path, width: int, height: int) -> np.ndarray:
     """Read all events of a ``.npy``/``.npz`` file, validated against a width x height sensor."""
     path = Path(path)
