@@ -1,27 +1,29 @@
-"""First budget model: will this bundle, at this event rate, keep up on this chip?
+"""The budget model: will this bundle, at this event rate, keep up on this chip?
 
 Counting convention (docs/budget.md): work is counted in MACs (one multiply-add = 1 MAC);
 FLOPs = 2 x MACs; a chip's "TOPS"/"TFLOPS" are 1e12 ops/s with ops = FLOP-equivalents, so
 required TOPS = 2 x MACs/s / 1e12 whatever the precision.
 
-Work per event (graph branch), per layer l with nodes-per-event ratio r_l and mean degree d_l
-(in-edges per node), for each spline conv of the layer with input width c, per node:
+Work per event (graph branch) comes from one of three sources:
+* the asynchronous runtime's counters on a stream (runtime/async_work.py): MACs per layer as
+  counted, rows and messages per event from them;
+* batch graphs measured on the stream (``measure_event_graph``): degree d_l and node ratio r_l;
+* analytically, per layer l with node ratio r_l and mean degree d_l (in-edges per node), for
+  each spline conv with input width c, per node:
     mode "lut":     d_l * c * C_out          one LUT row (c x C_out) times x_src per message
     mode "kernel":  K^2 * c * C_out          z = x @ all K^2 folded kernels (runtime/gnn.py)
                   + d_l * 4 * C_out          4 non-zero basis products per edge combine z rows
-  + c * C_out                                root weight
-plus C_in * C_out for the skip linear; conv_a takes c = C_in, conv_b c = C_out. Bias, batch norm,
-ReLU, pooling, position/image-feature concatenation and bilinear sampling count 0 MACs.
-MACs per event = sum_l r_l * MACs per node of layer l (times fps * window_us / 1e6 when d, r
-were measured on batch windows, see ``measure_event_graph``).
-Work per frame: cnn MACs per frame + head MACs per object x objects, at ``fps`` frames/s.
+  + c * C_out root weight, plus C_in * C_out for the skip linear; conv_a takes c = C_in, conv_b
+  c = C_out; MACs per event = sum_l r_l * MACs per node (times fps * window_us / 1e6 for batch
+  windows). Bias, BN, ReLU, pooling, concatenation and bilinear sampling count 0 MACs.
+Work per frame: CNN MACs + head MACs per object x objects, at ``fps``; in async mode also a head
+evaluation per head tick between frames.
 
-Compute check: required peak-equivalent TOPS = 2 (R * graph MACs / e_gather + fps * frame MACs /
-e_dense) / 1e12 against the selected peak; e_* are the profile's sustained-efficiency assumptions.
-Bandwidth check: DRAM bytes per event (neighbour feature gathers or, in kernel mode, z writes
-and z-row gathers; own feature, output write, edge indices; LUT rows either cached on chip and
-read once per frame, or read per message) x R
-against e_bandwidth x peak GB/s. A load fits when both utilisations are <= ``max_utilisation``.
+Compute check: utilisation = 2 (R * graph MACs / e_gather + dense MACs/s / e_dense) / peak
+(+ updates/s x update overhead in async mode); e_* are the profile's sustained-efficiency
+factors (assumptions on chips, measured on a host). Bandwidth check: DRAM bytes per event x R
+(+ weights once per frame) against e_bandwidth x peak GB/s. A load fits when both utilisations
+are <= ``max_utilisation``. ``latency_estimate`` gives the latency per micro-batch (or frame).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ PRECISIONS = tuple(ELEMENT_BYTES)
 ENGINES = ("auto", "gpu", "total", "dla")
 LOAD_LEVELS = ("normal", "p99", "peak")
 LUT_TRAFFIC = ("cached", "per-message")
+MODES = ("async", "batch")  # the runtime being budgeted (docs/budget.md "Runtime mode")
 VERDICTS = ("fits", "fits normal only", "does not fit", "unknown")
 LAYER_NAMES = ("conv1", "layer2", "layer3", "layer4", "layer5")
 DEFAULT_NODES_PER_EVENT = 1.0
@@ -154,6 +157,9 @@ class BudgetOptions:
     max_utilisation: float = 1.0
     lut_traffic: str = "cached"  # "cached": LUT rows stay on chip | "per-message"
     power_modes: bool = True  # also evaluate power modes that publish their own figures
+    mode: str = "async"  # "async": event-by-event updates | "batch": one graph per frame
+    micro_batch_ms: float = 5.0  # async: stream time per graph update
+    head_rate_ms: float | None = 5.0  # async: head evaluations between frames (None: frames only)
 
     def check(self) -> BudgetOptions:
         def bad(flag: str, expected: str, got: object) -> InputError:
@@ -180,6 +186,12 @@ class BudgetOptions:
             raise bad("--max-utilisation", "> 0", self.max_utilisation)
         if self.lut_traffic not in LUT_TRAFFIC:
             raise bad("--lut-traffic", " | ".join(LUT_TRAFFIC), self.lut_traffic)
+        if self.mode not in MODES:
+            raise bad("--mode", " | ".join(MODES), self.mode)
+        if not self.micro_batch_ms > 0:
+            raise bad("--micro-batch-ms", "> 0", self.micro_batch_ms)
+        if self.head_rate_ms is not None and not self.head_rate_ms > 0:
+            raise bad("--head-rate-ms", "> 0 (or none: frames only)", self.head_rate_ms)
         return self
 
 
@@ -350,6 +362,11 @@ class Work:
     degree_source: str
     nodes_source: str
     passes_per_event: float = 1.0  # batch runtime: fps * window_us / 1e6 (measured windows)
+    mode: str = "async"
+    micro_batch_ms: float = 5.0
+    updates_per_s: float = 0.0  # async: graph updates per second of stream (0 in batch mode)
+    head_ticks_per_s: float = 0.0  # async: head evaluations between frames per second
+    work_source: str = "analytic"  # "analytic" | "batch graphs" | "async counters"
 
     @property
     def graph_macs_per_event(self) -> float:
@@ -358,6 +375,16 @@ class Work:
     @property
     def frame_macs(self) -> int:
         return self.cnn_macs_per_frame + self.head_macs_per_object * self.objects
+
+    @property
+    def head_tick_macs(self) -> int:
+        """MACs of one head evaluation between frames (every tracked object)."""
+        return self.head_macs_per_object * self.objects
+
+    @property
+    def dense_macs_per_s(self) -> float:
+        """CNN + head MACs per second of stream: frames, plus head ticks between them."""
+        return self.frame_macs * self.fps + self.head_tick_macs * self.head_ticks_per_s
 
     def bytes_per_s(self, rate: float, lut_traffic: str) -> float:
         act = self.passes_per_event * sum(lw.act_bytes_per_event for lw in self.layers)
@@ -378,6 +405,10 @@ class Work:
             "fps": self.fps,
             "frame_macs": self.frame_macs,
             "frame_gflops_per_s": FLOPS_PER_MAC * self.frame_macs * self.fps / 1e9,
+            "dense_gflops_per_s": FLOPS_PER_MAC * self.dense_macs_per_s / 1e9,
+            "mode": self.mode, "work_source": self.work_source,
+            "micro_batch_ms": self.micro_batch_ms if self.mode == "async" else None,
+            "updates_per_s": self.updates_per_s, "head_ticks_per_s": self.head_ticks_per_s,
             "element_bytes": self.element_bytes,
             "act_bytes_per_event": sum(lw.act_bytes_per_event for lw in self.layers),
             "weight_bytes": sum(lw.weight_bytes for lw in self.layers),
@@ -427,11 +458,74 @@ def _layer_work(layer: LayerSpec, model: ModelSpec, d: float, r: float, b: int) 
     )
 
 
+def _layer_work_async(layer: LayerSpec, model: ModelSpec, counts, events: int, b: int
+                      ) -> LayerWork:
+    """A layer's work per event from the asynchronous runtime's counters (runtime/async_work):
+    MACs as counted; bytes per conv: messages x (c_in b + 4 index bytes) gathered, rows x
+    (c_in + c_out) b own feature and output, plus the skip input; no-reuse weights: one c_in x
+    c_out matrix per message and root, and the skip matrix per skip row."""
+    used = [c for c in counts.convs if c.name in layer.convs]
+    act = no_reuse = 0.0
+    for c in used:
+        act += c.messages * (c.c_in * b + INDEX_BYTES_PER_EDGE) + c.rows * (c.c_in + c.c_out) * b
+        no_reuse += (c.messages + c.rows) * c.c_in * c.c_out * b
+    act += counts.skip_rows * counts.skip_c_in * b
+    no_reuse += counts.skip_rows * layer.c_in * layer.c_out * b
+    rows = used[0].rows if used else 0
+    degree = used[0].messages / rows if rows else 0.0
+    resident = _layer_work(layer, model, degree, 0.0, b).weight_bytes
+    return LayerWork(
+        name=layer.name, degree=degree, nodes_per_event=rows / events,
+        macs_per_node=counts.macs / rows if rows else 0.0, macs_per_event=counts.macs / events,
+        act_bytes_per_event=act / events, weight_bytes=resident,
+        weight_bytes_per_event_no_reuse=no_reuse / events,
+    )
+
+
+def _async_rates(options: BudgetOptions) -> tuple[float, float]:
+    """(updates/s, head ticks/s between frames) of the asynchronous loop, analytically:
+    1000 / micro_batch_ms updates (frame times add a few more when not on the grid), and
+    1000 / head_rate_ms - fps head evaluations (ticks on frames are frame steps)."""
+    if options.mode != "async":
+        return 0.0, 0.0
+    ticks = 0.0 if options.head_rate_ms is None else max(0.0, 1e3 / options.head_rate_ms
+                                                         - options.fps)
+    return 1e3 / options.micro_batch_ms, ticks
+
+
 def estimate_work(
-    model: ModelSpec, options: BudgetOptions, graph: GraphMeasurement | None = None
+    model: ModelSpec, options: BudgetOptions, graph: GraphMeasurement | None = None,
+    async_work=None,
 ) -> Work:
-    """MACs and bytes per event and per frame (see module doc for the formulas)."""
+    """MACs and bytes per event and per frame (see module doc for the formulas).
+
+    ``async_work`` (runtime/async_work.AsyncWorkMeasurement): per-layer work from the
+    asynchronous runtime's counters on a stream, which replaces the degree/node-ratio model;
+    needs ``options.mode == "async"``. ``graph`` measured on batch windows needs "batch"."""
     n = len(model.layers)
+    b = ELEMENT_BYTES[options.precision]
+    updates_per_s, ticks_per_s = _async_rates(options)
+    if async_work is not None:
+        if options.mode != "async":
+            raise InputError("--mode", "the asynchronous runtime's counters describe the "
+                             "asynchronous runtime", expected="async", got=options.mode)
+        if async_work.events <= 0:
+            raise InputError(async_work.source, "no events were processed", field="events")
+        if len(async_work.layers) != n:
+            raise InputError(async_work.source, "", field="layers", expected=f"{n} layers",
+                             got=len(async_work.layers))
+        layers = tuple(_layer_work_async(lay, model, cnt, async_work.events, b)
+                       for lay, cnt in zip(model.layers, async_work.layers, strict=True))
+        src = f"measured ({async_work.source})"
+        return Work(layers=layers, cnn_macs_per_frame=model.cnn_macs_per_frame,
+                    head_macs_per_object=model.head_macs_per_object, objects=options.objects,
+                    fps=options.fps, element_bytes=b, degree_source=src, nodes_source=src,
+                    mode="async", micro_batch_ms=async_work.micro_batch_us / 1e3,
+                    updates_per_s=async_work.updates_per_s,
+                    head_ticks_per_s=async_work.head_ticks_per_s, work_source="async counters")
+    if graph is not None and graph.window_us is not None and options.mode != "batch":
+        raise InputError("--mode", "a graph measured on batch windows (--measure-graph) "
+                         "describes the batch runtime", expected="batch", got=options.mode)
     if options.degree is not None:
         degrees, dsrc = (options.degree,) * n, "given (--degree)"
     elif graph is not None:
@@ -446,7 +540,6 @@ def estimate_work(
     else:
         ratios = (DEFAULT_NODES_PER_EVENT,) * n
         rsrc = "assumed: one updated node per event per layer"
-    b = ELEMENT_BYTES[options.precision]
     layers = tuple(_layer_work(lay, model, float(d), float(r), b)
                    for lay, d, r in zip(model.layers, degrees, ratios, strict=True))
     passes = 1.0
@@ -455,7 +548,9 @@ def estimate_work(
     return Work(layers=layers, cnn_macs_per_frame=model.cnn_macs_per_frame,
                 head_macs_per_object=model.head_macs_per_object, objects=options.objects,
                 fps=options.fps, element_bytes=b, degree_source=dsrc, nodes_source=rsrc,
-                passes_per_event=passes)
+                passes_per_event=passes, mode=options.mode, micro_batch_ms=options.micro_batch_ms,
+                updates_per_s=updates_per_s, head_ticks_per_s=ticks_per_s,
+                work_source="batch graphs" if graph is not None else "analytic")
 
 
 # --------------------------------------------------------------------------- chips
@@ -488,17 +583,47 @@ def select_compute(
     return None
 
 
-def _efficiency(profile: Profile) -> tuple[dict[str, float], list[str]]:
+def _describe(name: str, a) -> str:
+    tag = "assumption" if a.assumption else f"measured: {a.source}"
+    scope = f" [{a.precision}]" if getattr(a, "precision", None) else ""
+    unit = " us" if a.unit == "us" else ""
+    return f"{name} {a.value:g}{unit}: profile{scope} ({tag})"
+
+
+def _efficiency(profile: Profile, precision: str, mode: str = "batch"
+                ) -> tuple[dict[str, float], list[str]]:
+    """Sustained-efficiency factors (and, in async mode, the per-update overhead in us) for
+    ``precision``: the profile's precision-scoped entry, else its generic one, else the budget
+    default. In async mode ``gather_efficiency`` is the profile's ``async_gather_efficiency``
+    when it has one (a host measures it), else its ``gather_efficiency``."""
     values, notes = {}, []
     for name, default in DEFAULT_EFFICIENCY.items():
-        a = profile.assumption(name)
+        a = None
+        if name == "gather_efficiency" and mode == "async":
+            a = profile.assumption("async_gather_efficiency", precision)
+            # a host measures the (float-only) async runtime against its fp32 peak: that
+            # generic entry does not carry over to another precision's peak
+            if a is not None and (a.precision == precision or precision == "fp32"
+                                  or profile.kind != "host"):
+                values[name] = a.value
+                notes.append(_describe("async_gather_efficiency", a))
+                continue
+            if a is not None:
+                notes.append("async_gather_efficiency: measured against the host's fp32 peak; "
+                             f"not used at {precision}")
+        a = profile.assumption(name, precision)
         if a is None:
             values[name] = default
             notes.append(f"{name} {default:g}: budget default (assumption)")
         else:
             values[name] = a.value
-            tag = "assumption" if a.assumption else f"measured: {a.source}"
-            notes.append(f"{name} {a.value:g}: profile ({tag})")
+            notes.append(_describe(name, a))
+    if mode == "async":
+        a = profile.assumption("update_overhead_us", precision)
+        values["update_overhead_us"] = 0.0 if a is None else a.value
+        notes.append("update_overhead_us 0: the profile gives no fixed cost per micro-batch "
+                     "update (kernel launches, bookkeeping): not modelled" if a is None
+                     else _describe("update_overhead_us", a))
     return values, notes
 
 
@@ -528,12 +653,13 @@ def evaluate_chip(
 
 def _row(profile: Profile, mode: str | None, work: Work, load: StreamLoad,
          options: BudgetOptions, model: ModelSpec | None) -> dict[str, Any]:
-    eff, eff_notes = _efficiency(profile)
+    eff, eff_notes = _efficiency(profile, options.precision, work.mode)
     notes: list[str] = []
     if profile.status != "released":
         notes.append(f"status: {profile.status} (not a chip one can buy)")
     graph_ops = _levels(lambda lvl: FLOPS_PER_MAC * work.graph_macs_per_event * load.rate(lvl))
-    frame_ops = FLOPS_PER_MAC * work.frame_macs * work.fps
+    frame_ops = FLOPS_PER_MAC * work.dense_macs_per_s
+    overhead = work.updates_per_s * eff.get("update_overhead_us", 0.0) / 1e6  # s per stream s
     required = {k: (v + frame_ops) / 1e12 for k, v in graph_ops.items()}
     required_peak = {k: (v / eff["gather_efficiency"] + frame_ops / eff["dense_efficiency"]) / 1e12
                      for k, v in graph_ops.items()}
@@ -545,13 +671,14 @@ def _row(profile: Profile, mode: str | None, work: Work, load: StreamLoad,
         "precision": options.precision, "required_tops": required,
         "required_peak_tops": required_peak,
         "efficiency": {k.removesuffix("_efficiency"): v for k, v in eff.items()},
+        "overhead_s_per_s": overhead,
     }
     if sel is None:
         notes.append(f"no {options.precision} figure for engine '{options.engine}' in the "
                      f"profile{'' if mode is None else f' (mode {mode})'}: not judged")
         row.update(engine=None, available_tops=None, available_figure=None, utilisation=None,
                    bandwidth=_bandwidth(profile, pm, work, load, options, eff, notes),
-                   binding_utilisation=None, bound=None, verdict="unknown",
+                   binding_utilisation=None, bound=None, verdict="unknown", latency=None,
                    assumptions=notes + eff_notes + _work_notes(work, load, options, model))
         return row
     fig = sel.figure
@@ -562,7 +689,7 @@ def _row(profile: Profile, mode: str | None, work: Work, load: StreamLoad,
                     else "") + ")")
     if sel.note:
         notes.append(sel.note)
-    util = {k: v / avail for k, v in required_peak.items()}
+    util = {k: v / avail + overhead for k, v in required_peak.items()}
     bw = _bandwidth(profile, pm, work, load, options, eff, notes)
     binding = {k: max(util[k], bw["utilisation"][k]) if bw else util[k] for k in LOAD_LEVELS}
     lvl = options.verdict_load
@@ -575,9 +702,72 @@ def _row(profile: Profile, mode: str | None, work: Work, load: StreamLoad,
                           "assumption": fig.figure.assumption, "source": fig.figure.source},
         utilisation=util, bandwidth=bw, binding_utilisation=binding, bound=bound,
         verdict=verdict(binding["normal"], binding[lvl], options.max_utilisation),
+        latency=latency_estimate(work, load, eff, avail, binding),
+        max_events_per_s=max_event_rate(work, eff, avail, bw, options, overhead),
         assumptions=notes + eff_notes + _work_notes(work, load, options, model),
     )
     return row
+
+
+def max_event_rate(work: Work, eff: dict[str, float], avail_tops: float,
+                   bw: dict[str, Any] | None, options: BudgetOptions, overhead: float
+                   ) -> dict[str, Any]:
+    """Largest event rate R whose utilisation stays <= ``options.max_utilisation`` at the given
+    frame rate (frames, head ticks and update overhead fixed; graph work and bytes grow with R).
+    Both utilisations are affine in R: u(R) = u0 + R u1; R_max = (limit - u0) / u1, 0 when the
+    fixed part alone exceeds the limit."""
+    limit = options.max_utilisation
+    peak = avail_tops * 1e12
+    u1 = FLOPS_PER_MAC * work.graph_macs_per_event / (eff["gather_efficiency"] * peak)
+    u0 = FLOPS_PER_MAC * work.dense_macs_per_s / (eff["dense_efficiency"] * peak) + overhead
+    rates = {"compute": max(0.0, (limit - u0) / u1) if u1 > 0 else None}
+    if bw is not None:
+        usable = bw["usable_gbps"] * 1e9
+        b0 = work.bytes_per_s(0.0, options.lut_traffic)
+        b1 = work.bytes_per_s(1.0, options.lut_traffic) - b0
+        rates["bandwidth"] = max(0.0, (limit * usable - b0) / b1) if b1 > 0 else None
+    finite = {k: v for k, v in rates.items() if v is not None}
+    bound = min(finite, key=finite.get) if finite else None
+    return {"events_per_s": finite.get(bound), "bound": bound, "by_bound": rates,
+            "fixed_utilisation": u0}
+
+
+def latency_estimate(work: Work, load: StreamLoad, eff: dict[str, float], avail_tops: float,
+                     binding: dict[str, float]) -> dict[str, Any]:
+    """Latency from an event's arrival to the end of the update that includes it (ms).
+
+    async, micro-batch T = micro_batch_ms, at rate R of each load level:
+        update (service) = overhead + 2 R T graph_MACs/event / (e_gather peak)
+                           + head tick MACs x 2 / (e_dense peak)   (when ticks run)
+        frame            = 2 frame_MACs / (e_dense peak)           (CNN + head step at a frame)
+        mean = T / 2 + update;   worst = T + update + frame
+    batch, period T = 1 / fps:
+        update = 2 R T graph_MACs/event / (e_gather peak) + frame;  mean = T/2 + update;
+        worst = T + update
+    None at a level whose binding utilisation exceeds 1: the queue grows without bound.
+    Peak = the chip figure in ops/s (avail_tops x 1e12)."""
+    peak = avail_tops * 1e12
+    frame_s = FLOPS_PER_MAC * work.frame_macs / (eff["dense_efficiency"] * peak)
+    if work.mode == "async":
+        period = work.micro_batch_ms / 1e3
+        tick_share = min(1.0, work.head_ticks_per_s * period)
+        head_s = tick_share * FLOPS_PER_MAC * work.head_tick_macs / (eff["dense_efficiency"] * peak)
+        fixed = eff.get("update_overhead_us", 0.0) / 1e6 + head_s
+    else:
+        period = 1.0 / work.fps
+        fixed = frame_s
+    update, mean, worst = {}, {}, {}
+    for lvl in LOAD_LEVELS:
+        graph_s = (FLOPS_PER_MAC * load.rate(lvl) * period * work.graph_macs_per_event
+                   / (eff["gather_efficiency"] * peak))
+        u = fixed + graph_s
+        ok = binding[lvl] <= 1.0
+        update[lvl] = 1e3 * u if ok else None
+        mean[lvl] = 1e3 * (period / 2 + u) if ok else None
+        worst[lvl] = 1e3 * (period + u + (frame_s if work.mode == "async" else 0.0)) if ok else None
+    return {"unit": "micro-batch" if work.mode == "async" else "frame",
+            "period_ms": 1e3 * period, "frame_ms": 1e3 * frame_s, "update_ms": update,
+            "mean_ms": mean, "worst_ms": worst}
 
 
 def _bandwidth(profile: Profile, pm, work: Work, load: StreamLoad, options: BudgetOptions,
@@ -607,7 +797,15 @@ def _bandwidth(profile: Profile, pm, work: Work, load: StreamLoad, options: Budg
 
 def _work_notes(work: Work, load: StreamLoad, options: BudgetOptions,
                 model: ModelSpec | None) -> list[str]:
+    if work.mode == "async":
+        runtime = (f"runtime: asynchronous, {work.micro_batch_ms:g} ms micro-batches "
+                   f"({work.updates_per_s:.4g} updates/s), {work.head_ticks_per_s:.4g} head "
+                   f"evaluations/s between frames; work: {work.work_source}")
+    else:
+        runtime = f"runtime: batch, one graph per frame at {work.fps:g} fps; work: " \
+                  f"{work.work_source}"
     notes = [
+        runtime,
         f"degree: {work.degree_source} ({', '.join(f'{lw.degree:.4g}' for lw in work.layers)})",
         f"nodes per event: {work.nodes_source} "
         f"({', '.join(f'{lw.nodes_per_event:.4g}' for lw in work.layers)})"
@@ -651,16 +849,19 @@ def paper_reference(profile: Profile | None = None) -> dict[str, Any]:
 def budget_report(
     manifest: dict[str, Any], load: StreamLoad, profiles: list[Profile],
     options: BudgetOptions = BudgetOptions(), graph: GraphMeasurement | None = None,
-    source: str = "manifest.json", stream: dict[str, Any] | None = None,
+    source: str = "manifest.json", stream: dict[str, Any] | None = None, async_work=None,
 ) -> dict[str, Any]:
-    """The whole budget as a JSON-able dict: stream, work, one row per chip/mode, paper figures."""
+    """The whole budget as a JSON-able dict: stream, work, one row per chip/mode, paper figures.
+    ``async_work``: runtime/async_work.AsyncWorkMeasurement (work from the runtime's counters)."""
     options = options.check()
     model = model_spec_from_manifest(manifest, source)
-    work = estimate_work(model, options, graph)
+    work = estimate_work(model, options, graph, async_work)
     chips = [row for p in profiles for row in evaluate_chip(p, work, load, options, model)]
     work_d = work.to_dict()
     work_d["config"] = model.config_name
     work_d["vs_paper_mflops_per_event"] = work_d["graph_mflops_per_event"] / PAPER_MFLOPS_PER_EVENT
+    if async_work is not None:
+        work_d["async_counters"] = async_work.to_dict()
     opts = asdict(options)
     return {
         "stream": {"load": load.to_dict(), **({"stats": stream} if stream else {})},

@@ -1,8 +1,9 @@
 """Chip profiles: TOML data files (package ``eventad.profiles``) loaded into frozen dataclasses.
 
 A profile describes one chip or module: compute peaks per engine, precision and sparsity, memory
-bandwidth and size, power modes with their own figures, and the planning factors (sustained
-efficiencies) a budget needs, each labelled as an assumption. docs/profiles.md documents the schema.
+bandwidth and size, power modes with their own figures, and the planning factors a budget needs
+(sustained efficiencies, the asynchronous runtime's update overhead; generic or scoped to one
+execution precision), each labelled as an assumption. docs/profiles.md documents the schema.
 Validation is strict: a missing key, an unknown key, a wrong type or a wrong unit is an InputError
 naming the file and the key (``compute[2].unit``). Missing figures are absent, never zero.
 """
@@ -26,7 +27,12 @@ ENGINES = ("total", "gpu", "dla", "cpu")
 PRECISIONS = ("fp32", "fp16", "fp8", "fp4", "int8", "unspecified")
 SPARSITIES = ("dense", "sparse", "unspecified")
 BASES = ("vendor-peak", "derived", "measured")
-ASSUMPTION_NAMES = ("gather_efficiency", "dense_efficiency", "bandwidth_efficiency")
+ASSUMPTION_NAMES = ("gather_efficiency", "dense_efficiency", "bandwidth_efficiency",
+                    "async_gather_efficiency", "update_overhead_us")
+#: unit of each planning factor: fractions are 0 < v <= 1; "us" is any duration > 0
+ASSUMPTION_UNITS = {"gather_efficiency": "fraction", "dense_efficiency": "fraction",
+                    "bandwidth_efficiency": "fraction", "async_gather_efficiency": "fraction",
+                    "update_overhead_us": "us"}
 #: allowed unit per precision: integer formats count ops (TOPS), float formats FLOPs (TFLOPS)
 COMPUTE_UNITS = {
     "int8": ("TOPS",),
@@ -91,7 +97,12 @@ class PowerMode:
 
 @dataclass(frozen=True)
 class Assumption:
-    """A planning factor (fraction of a peak that is sustained); measured only on a host."""
+    """A planning factor: a fraction of a peak that is sustained (unit "fraction"), or a fixed
+    cost (``update_overhead_us``, unit "us"); measured only on a host.
+
+    ``precision`` None: the generic entry ``[assumptions.<name>]``; else the entry scoped to that
+    execution precision, ``[assumptions.<precision>.<name>]``.
+    """
 
     name: str
     value: float
@@ -99,6 +110,12 @@ class Assumption:
     note: str
     assumption: bool
     source: str | None = None
+    precision: str | None = None
+
+    @property
+    def key(self) -> str:
+        """The dotted key under ``assumptions``: ``name`` or ``precision.name``."""
+        return self.name if self.precision is None else f"{self.precision}.{self.name}"
 
 
 @dataclass(frozen=True)
@@ -130,11 +147,28 @@ class Profile:
         known = ", ".join(m.name for m in self.power_modes) or "none"
         raise InputError(self.path, f"no power mode '{name}' (modes: {known})", field="power_modes")
 
-    def assumption(self, name: str) -> Assumption | None:
+    def assumption(self, name: str, precision: str | None = None) -> Assumption | None:
+        """The planning factor ``name`` for execution at ``precision``: the entry scoped to that
+        precision when the profile has one, else the generic entry, else None.
+
+        ``name`` must be one of ASSUMPTION_NAMES and ``precision`` one of PRECISIONS (or None):
+        a typo raises ValueError rather than silently falling back to a default.
+        """
+        if name not in ASSUMPTION_NAMES:
+            raise ValueError(f"unknown planning factor {name!r}; expected one of "
+                             f"{', '.join(ASSUMPTION_NAMES)}")
+        if precision is not None and precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; expected one of "
+                             f"{', '.join(PRECISIONS)}")
+        generic = None
         for a in self.assumptions:
-            if a.name == name:
+            if a.name != name:
+                continue
+            if precision is not None and a.precision == precision:
                 return a
-        return None
+            if a.precision is None:
+                generic = a
+        return generic
 
     def find_compute(
         self, engine: str, precision: str, sparsity: str, mode: str | None = None
@@ -296,24 +330,35 @@ def _power_modes(ck: _Check, value: Any, kind: str) -> tuple[PowerMode, ...]:
     return tuple(modes)
 
 
+def _assumption(ck: _Check, value: Any, name: str, precision: str | None) -> Assumption:
+    """One ``[assumptions.<name>]`` or ``[assumptions.<precision>.<name>]`` table."""
+    k = "assumptions." + (name if precision is None else f"{precision}.{name}")
+    t = ck.table(value, k, ("value", "unit", "note", "assumption"), ("source",))
+    unit = ASSUMPTION_UNITS[name]
+    if t["unit"] != unit:
+        raise ck.fail(f"{k}.unit", repr(unit), repr(t["unit"]), "wrong unit")
+    is_assumption = ck.boolean(t["assumption"], f"{k}.assumption")
+    src = _opt(t, "source", ck.string, k)
+    if not is_assumption and src is None:
+        raise InputError(ck.source, "a factor that is not an assumption must name its "
+                         "measurement", field=f"{k}.source")
+    upper = 1.0 if unit == "fraction" else None
+    return Assumption(name=name, value=ck.number(t["value"], f"{k}.value", upper=upper),
+                      unit=unit, note=ck.string(t["note"], f"{k}.note"),
+                      assumption=is_assumption, source=src, precision=precision)
+
+
 def _assumptions(ck: _Check, value: Any) -> tuple[Assumption, ...]:
-    d = ck.table(value, "assumptions", (), ASSUMPTION_NAMES)
-    out = []
-    for name in ASSUMPTION_NAMES:
-        if name not in d:
+    """Generic factors (``assumptions.<name>``) first, then per precision in PRECISIONS order
+    (``assumptions.<precision>.<name>``), each in ASSUMPTION_NAMES order."""
+    d = ck.table(value, "assumptions", (), (*ASSUMPTION_NAMES, *PRECISIONS))
+    out = [_assumption(ck, d[name], name, None) for name in ASSUMPTION_NAMES if name in d]
+    for precision in PRECISIONS:
+        if precision not in d:
             continue
-        k = f"assumptions.{name}"
-        t = ck.table(d[name], k, ("value", "unit", "note", "assumption"), ("source",))
-        if t["unit"] != "fraction":
-            raise ck.fail(f"{k}.unit", "'fraction'", repr(t["unit"]), "wrong unit")
-        is_assumption = ck.boolean(t["assumption"], f"{k}.assumption")
-        src = _opt(t, "source", ck.string, k)
-        if not is_assumption and src is None:
-            raise InputError(ck.source, "a factor that is not an assumption must name its "
-                             "measurement", field=f"{k}.source")
-        out.append(Assumption(name=name, value=ck.number(t["value"], f"{k}.value", upper=1.0),
-                              unit="fraction", note=ck.string(t["note"], f"{k}.note"),
-                              assumption=is_assumption, source=src))
+        scoped = ck.table(d[precision], f"assumptions.{precision}", (), ASSUMPTION_NAMES)
+        out += [_assumption(ck, scoped[name], name, precision)
+                for name in ASSUMPTION_NAMES if name in scoped]
     return tuple(out)
 
 
@@ -354,7 +399,7 @@ def profile_from_dict(data: dict[str, Any], source: str, stem: str | None = None
         power_range = (lo, hi)
     assumptions = _assumptions(ck, d["assumptions"]) if "assumptions" in d else ()
     if kind == "host" and any(a.assumption for a in assumptions):
-        bad = next(a.name for a in assumptions if a.assumption)
+        bad = next(a.key for a in assumptions if a.assumption)
         raise ck.fail(f"assumptions.{bad}.assumption", "false (a host profile is measured)", "true")
     return Profile(
         name=name, display_name=ck.string(d["display_name"], "display_name"), kind=kind,

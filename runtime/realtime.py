@@ -284,7 +284,8 @@ class RealtimeResult:
                 "objects": len(self.rows)}
 
 
-def _boundaries(t0: int, t1: int, opts: RealtimeOptions, frame_times: np.ndarray) -> np.ndarray:
+def update_boundaries(t0: int, t1: int, opts: RealtimeOptions, frame_times: np.ndarray
+                      ) -> np.ndarray:
     """Sorted unique stream times at which the loop stops, in (t0, t1] and the first after t1:
     multiples of ``micro_batch_us`` and of the head period, and frame times."""
 
@@ -311,7 +312,7 @@ def run_realtime(source: EventSource, gnn: IncrementalGNN, opts: RealtimeOptions
         c[k] = 0
     ftimes = np.asarray(frames.times_us if frames else np.zeros(0), np.int64)
     tracks = TrackBook(gnn.width, gnn.height)
-    bounds = _boundaries(source.t_start, source.t_end, opts, ftimes)
+    bounds = update_boundaries(source.t_start, source.t_end, opts, ftimes)
     frame_at = {int(t): i for i, t in enumerate(ftimes)}
     head_step = int(round(opts.head_rate_ms * 1000)) if opts.head_rate_ms is not None else 0
     lag_us = opts.max_lag_ms * 1000.0
@@ -452,6 +453,19 @@ def clip_feed(clip, backend, cfg) -> FrameFeed:
                      clip.boxes_at_frame, backend.image)
 
 
+def stream_span(event_t: np.ndarray, frame_times_us) -> tuple[int, int]:
+    """(t_start, t_end) of a clip's stream (us): just before its first event or frame, and its
+    last event or frame (what ``run_clip_async`` runs over)."""
+    times = np.asarray(frame_times_us, np.int64)
+    firsts = [int(event_t[0])] if event_t.size else []
+    lasts = [int(event_t[-1])] if event_t.size else []
+    if times.size:
+        firsts.append(int(times[0]))
+        lasts.append(int(times[-1]))
+    t0 = min(firsts) - 1 if firsts else 0
+    return t0, max(lasts) if lasts else t0
+
+
 def run_clip_async(clip, backend, cfg, opts: RealtimeOptions, *, frame_policy: str = "insertion",
                    gnn: IncrementalGNN | None = None) -> RealtimeResult:
     """The asynchronous loop over a clip: its events, frames and boxes, a Backend's models.
@@ -462,15 +476,8 @@ def run_clip_async(clip, backend, cfg, opts: RealtimeOptions, *, frame_policy: s
     net = backend.gnn
     gnn = gnn or IncrementalGNN(net, cfg.graph.window_us, frame_policy)
     ev = clip.events
-    times = np.asarray(clip.frame_times_us, np.int64)
-    firsts = [int(ev["t"][0])] if ev.size else []
-    if times.size:
-        firsts.append(int(times[0]))
-    lasts = [int(ev["t"][-1])] if ev.size else []
-    if times.size:
-        lasts.append(int(times[-1]))
-    t0 = min(firsts) - 1 if firsts else 0
-    source = ArraySource(ev, t0, max(lasts) if lasts else t0)
+    t0, t1 = stream_span(ev["t"], clip.frame_times_us)
+    source = ArraySource(ev, t0, t1)
     a = cfg.anomaly
     head = HeadRunner(backend.head, a.event_layers, a.event_hidden, a.box_hidden,
                       a.nearest_nodes, cfg.sensor.width, cfg.sensor.height)

@@ -183,8 +183,10 @@ def test_measure_event_graph_by_hand():
     assert g.nodes_per_event == (1.0, 0.5, 0.5, 0.25, 0.25)
     assert g.window_us == 50_000 and "1 windows" in g.source
     model = model_spec_from_manifest(m)
-    w20 = estimate_work(model, BudgetOptions(fps=20), g)
-    w40 = estimate_work(model, BudgetOptions(fps=40), g)
+    w20 = estimate_work(model, BudgetOptions(fps=20, mode="batch"), g)
+    w40 = estimate_work(model, BudgetOptions(fps=40, mode="batch"), g)
+    with pytest.raises(InputError, match="batch runtime"):  # batch windows != async work
+        estimate_work(model, BudgetOptions(fps=20, mode="async"), g)
     assert w20.passes_per_event == 1.0 and w40.passes_per_event == 2.0
     assert w40.graph_macs_per_event == pytest.approx(2 * w20.graph_macs_per_event)
     # conv1 at degree 1.75: 1.75*3*2 + 6 = 16.5; layer2 at degree 0: root 12 + 9, skip 12 -> 33
@@ -294,8 +296,8 @@ def test_verdict_thresholds(u_normal, u_peak, limit, expected):
 
 
 def test_required_tops_by_hand(tmp_path):
-    work = estimate_work(model_spec_from_manifest(tiny_manifest()),
-                         BudgetOptions(fps=10, objects=3))
+    opts = BudgetOptions(fps=10, objects=3, head_rate_ms=None)  # frames only: no head ticks
+    work = estimate_work(model_spec_from_manifest(tiny_manifest()), opts)
     load = StreamLoad.fixed(1000.0, peak_rate=4000.0)
     # frame MACs/s = (1000 + 50*3) * 10 = 11500; graph MACs/s = 622 * rate
     normal_ops = 2 * (622 * 1000 + 11500)
@@ -303,17 +305,16 @@ def test_required_tops_by_hand(tmp_path):
     peak_eq_4k = 2 * (622 * 4000 / 0.1 + 11500 / 0.5)
     # choose the chip so that normal uses exactly 40 % and the peak does not fit
     tops = normal_peak_eq / 0.4 / 1e12
-    (row,) = evaluate_chip(_chip(tmp_path, tops), work, load, BudgetOptions(fps=10, objects=3))
+    (row,) = evaluate_chip(_chip(tmp_path, tops), work, load, opts)
     assert row["required_tops"]["normal"] == pytest.approx(normal_ops / 1e12)
     assert row["required_peak_tops"]["normal"] == pytest.approx(normal_peak_eq / 1e12)
     assert row["utilisation"]["normal"] == pytest.approx(0.4)
     assert row["utilisation"]["p99"] == pytest.approx(peak_eq_4k / normal_peak_eq * 0.4)
     assert row["verdict"] == "fits normal only" and row["bound"] == "compute"
     assert row["engine"] == "gpu" and row["available_tops"] == pytest.approx(tops)
-    (big,) = evaluate_chip(_chip(tmp_path, 1.0), work, load, BudgetOptions(fps=10, objects=3))
+    (big,) = evaluate_chip(_chip(tmp_path, 1.0), work, load, opts)
     assert big["verdict"] == "fits"
-    (small,) = evaluate_chip(_chip(tmp_path, tops / 10), work, load,
-                             BudgetOptions(fps=10, objects=3))
+    (small,) = evaluate_chip(_chip(tmp_path, tops / 10), work, load, opts)
     assert small["verdict"] == "does not fit"
 
 

@@ -10,6 +10,7 @@ import pytest
 
 from eventad.runtime.errors import InputError
 from eventad.runtime.profiles import (
+    ASSUMPTION_NAMES,
     list_profiles,
     load_all_profiles,
     load_profile,
@@ -59,6 +60,8 @@ def test_every_shipped_profile_loads(name):
     for a in ("gather_efficiency", "dense_efficiency", "bandwidth_efficiency"):
         fac = p.assumption(a)
         assert fac is not None and fac.assumption and 0 < fac.value <= 1 and fac.note
+        assert fac.precision is None and fac.key == a
+        assert p.assumption(a, "int8") is fac  # no int8-scoped entry shipped: the generic one
 
 
 def test_paper_table_figures_and_atlan_cancelled():
@@ -230,3 +233,115 @@ def test_invalid_toml_and_unknown_name(tmp_path):
         load_profile(path)
     with pytest.raises(InputError, match="unknown chip profile 'no-such-chip'.*paper-orin"):
         load_profile("no-such-chip")
+
+
+# --------------------------------------------------------------------------- per-precision factors
+
+SCOPED = VALID + """
+[assumptions.dense_efficiency]
+value = 0.5
+unit = "fraction"
+assumption = true
+note = "test"
+
+[assumptions.async_gather_efficiency]
+value = 0.02
+unit = "fraction"
+assumption = true
+note = "test"
+
+[assumptions.update_overhead_us]
+value = 40
+unit = "us"
+assumption = true
+note = "test"
+
+[assumptions.int8.gather_efficiency]
+value = 0.05
+unit = "fraction"
+assumption = true
+note = "int8 gather"
+
+[assumptions.int8.update_overhead_us]
+value = 25.5
+unit = "us"
+assumption = false
+note = "int8 overhead"
+source = "measured here"
+"""
+
+
+def test_precision_scoped_factors_and_fallback(tmp_path):
+    p = load_profile(_write(tmp_path, SCOPED))
+    assert [a.key for a in p.assumptions] == [
+        "gather_efficiency", "dense_efficiency", "async_gather_efficiency", "update_overhead_us",
+        "int8.gather_efficiency", "int8.update_overhead_us"]
+    g, g8 = p.assumption("gather_efficiency"), p.assumption("gather_efficiency", "int8")
+    assert (g.value, g.precision) == (0.1, None)
+    assert (g8.value, g8.precision, g8.note, g8.unit) == (0.05, "int8", "int8 gather", "fraction")
+    # no fp16 entry: the generic one; no entry at all: None
+    assert p.assumption("gather_efficiency", "fp16") is g
+    assert p.assumption("dense_efficiency", "int8").value == 0.5
+    assert p.assumption("bandwidth_efficiency") is None
+    assert p.assumption("bandwidth_efficiency", "int8") is None
+    # the new names: a fraction, and a duration in microseconds (no upper bound of 1)
+    assert p.assumption("async_gather_efficiency", "int8").value == 0.02
+    u, u8 = p.assumption("update_overhead_us"), p.assumption("update_overhead_us", "int8")
+    assert (u.value, u.unit, u.precision) == (40.0, "us", None)
+    assert (u8.value, u8.assumption, u8.source) == (25.5, False, "measured here")
+    with pytest.raises(ValueError, match="gather_eff"):
+        p.assumption("gather_eff")
+    with pytest.raises(ValueError, match="int4"):
+        p.assumption("gather_efficiency", "int4")
+    assert "update_overhead_us" in ASSUMPTION_NAMES
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "what"),
+    [
+        ('value = 40\nunit = "us"', 'value = 40\nunit = "fraction"',
+         "assumptions.update_overhead_us.unit", "'us'"),
+        ('value = 40\nunit = "us"', 'value = 0\nunit = "us"',
+         "assumptions.update_overhead_us.value", "> 0"),
+        ('value = 0.02\nunit = "fraction"', 'value = 2\nunit = "fraction"',
+         "assumptions.async_gather_efficiency.value", "<= 1"),
+        ('value = 0.02\nunit = "fraction"', 'value = 0.02\nunit = "us"',
+         "assumptions.async_gather_efficiency.unit", "'fraction'"),
+        ("[assumptions.int8.gather_efficiency]", "[assumptions.int4.gather_efficiency]",
+         "assumptions.int4", "unknown key"),
+        ("[assumptions.int8.gather_efficiency]", "[assumptions.int8.gather]",
+         "assumptions.int8.gather", "unknown key"),
+        ("value = 0.05", "value = 1.5", "assumptions.int8.gather_efficiency.value", "<= 1"),
+        ("value = 0.05\nunit = \"fraction\"", "value = 0.05\nunit = \"us\"",
+         "assumptions.int8.gather_efficiency.unit", "wrong unit"),
+        ('value = 25.5\nunit = "us"', 'value = 25.5\nunit = "ms"',
+         "assumptions.int8.update_overhead_us.unit", "'us'"),
+        ('note = "int8 gather"', 'note = "int8 gather"\ncolour = 1',
+         "assumptions.int8.gather_efficiency.colour", "unknown key"),
+        ('source = "measured here"\n', "", "assumptions.int8.update_overhead_us.source",
+         "measurement"),
+        ('note = "int8 overhead"', "", "assumptions.int8.update_overhead_us.note", "missing key"),
+    ],
+)
+def test_scoped_schema_errors_name_the_dotted_key(tmp_path, old, new, key, what):
+    assert old in SCOPED
+    path = _write(tmp_path, SCOPED.replace(old, new, 1))
+    with pytest.raises(InputError) as exc:
+        load_profile(path)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}: {key}: "), msg
+    assert what in msg, msg
+
+
+def test_scoped_factor_in_a_host_profile_must_be_measured(tmp_path):
+    host = (SCOPED.replace('kind = "module"', 'kind = "host"')
+            .replace("vendor-peak", "measured").replace("assumption = true", "assumption = false")
+            .replace('note = "test"', 'note = "test"\nsource = "m"')
+            .replace('note = "int8 gather"', 'note = "int8 gather"\nsource = "m"'))
+    p = load_profile(_write(tmp_path, host))
+    assert p.kind == "host" and not any(a.assumption for a in p.assumptions)
+    bad = host.replace('assumption = false\nnote = "int8 gather"',
+                       'assumption = true\nnote = "int8 gather"')
+    with pytest.raises(InputError, match=re.escape("assumptions.int8.gather_efficiency.assumption")
+                       + ".*host profile is measured"):
+        load_profile(_write(tmp_path, bad))

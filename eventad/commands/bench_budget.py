@@ -1,20 +1,26 @@
-"""`eventad bench budget`: does the budget model predict what the batch runtime achieves here?
+"""`eventad bench budget`: does the budget model predict what the runtime achieves here?
 
 Per config (default tiny and paper, random-init bundles exported into a temp folder unless given
 with --bundle CONFIG=DIR), in one process:
 
-1. calibrate this host with that bundle (runtime/calibrate.py, full sizes) -> host profile; the
-   graph stage is timed on one window at the clip's midpoint (outside the first --frames
-   frames when the clip is long enough, but the same stream: say so when reporting);
-2. measure the bundle's graph on the clip's events (budget.measure_event_graph);
+1. calibrate this host with that bundle (runtime/calibrate.py; with async, also
+   runtime/calibrate_async.py) -> host profile. The graph stage (batch) and the incremental
+   updates (async) are timed at the clip's midpoint: outside the first --frames frames when the
+   clip is long enough, but the same stream;
+2. work on the span of the first --frames frames: batch graphs (budget.measure_event_graph) for
+   the batch runtime; the asynchronous runtime's counters (async_work.measure_async_work, with
+   the frames' fusion maps, so the counts equal the run's) for the async runtime;
 3. predicted events/s = R / u, u = binding utilisation of the host profile at the fixed load R
-   (fp32, engine total), R = events of the processed span / its stream duration; u is the
-   predicted seconds of work per second of stream, so R / u is the max-speed event rate;
-4. measured events/s = events of the span / wall time of runtime/pipeline.run_clip (batch
-   runtime, onnxruntime CNN/head + numpy graph) on the first --frames frames;
-5. prediction_error = predicted / measured - 1 (positive: the model is optimistic).
+   (fp32, engine total), R = events of the span / its stream duration; u is the predicted
+   seconds of work per second of stream, so R / u is the max-speed event rate;
+4. measured events/s = events / wall time of runtime/pipeline.run_clip (batch: `eventad run`)
+   or of runtime/realtime.run_clip_async at max speed (`eventad run --mode async --max-speed`);
+5. prediction_error = predicted / measured - 1 (positive: the model is optimistic). The
+   per-config top-level keys are those of the async run (the batch run's when only batch runs).
 
-No constant is fitted to the measurement: the profile comes from the calibration kernels only.
+Async also compares per-update latencies: predicted (overhead + counted MACs / calibrated rate,
+plus the CNN at frames and the head at ticks) against those the run recorded.
+No constant is fitted to the measured run: the profile comes from the calibration only.
 """
 
 from __future__ import annotations
@@ -43,6 +49,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames of the clip to run (default 20)")
     p.add_argument("--quick-calibration", action="store_true",
                    help="calibrate with the small sizes (less accurate)")
+    p.add_argument("--modes", default="batch,async",
+                   help="runtimes to validate: batch (eventad run), async (eventad run --mode "
+                        "async --max-speed), or both (default)")
+    p.add_argument("--micro-batch-ms", type=float, default=5.0,
+                   help="async: micro-batch (default 5)")
+    p.add_argument("--head-rate-ms", type=float, default=5.0,
+                   help="async: head between frames every this many ms (0 = frames only; "
+                        "default 5)")
 
 
 def _cli(*argv: str) -> None:
@@ -68,7 +82,37 @@ def _bundles(args: argparse.Namespace, configs: list[str], tmp: Path) -> dict[st
     return out
 
 
-def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path) -> dict[str, Any]:
+def _span(clip, frames: int):
+    """(clip cut to its first ``frames`` frames and their events, events of the span, stream s).
+    The span is (first frame - 1 / fps, last frame]: the events the batch runtime uses."""
+    import numpy as np
+
+    n = min(frames, clip.n_frames)
+    times = clip.frame_times_us[:n]
+    t = clip.events["t"]
+    lo = np.searchsorted(t, times[0] - 1e6 / clip.fps, side="right")
+    hi = np.searchsorted(t, times[-1], side="right")
+    span = clip.events[lo:hi]
+    sub = dataclasses.replace(clip, frame_times_us=times, frame_paths=clip.frame_paths[:n],
+                              events=span)
+    return sub, span, n / clip.fps
+
+
+def _prediction(config: str, mode: str, rate: float, row: dict, measured: float,
+                work, extra: dict) -> dict[str, Any]:
+    util = row["binding_utilisation"]["normal"]
+    predicted = rate / util
+    err = predicted / measured - 1.0
+    return {"config": config, "mode": mode, "stream_ev_per_s": rate,
+            "predicted_events_per_s": predicted, "measured_events_per_s": measured,
+            "prediction_error": err, "within_target": abs(err) <= TARGET_ERROR,
+            "bound": row["bound"], "predicted_s_per_stream_s": util,
+            "graph_mflops_per_event": 2 * work.graph_macs_per_event / 1e6,
+            "efficiency": row["efficiency"], **extra}
+
+
+def _batch(config: str, bundle, clip, frames: int, profile) -> dict[str, Any]:
+    """Batch runtime: work from the batch graphs of the span, measured by run_clip."""
     import numpy as np
 
     from eventad.runtime.budget import (
@@ -79,6 +123,102 @@ def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path) -
         measure_event_graph,
         model_spec_from_manifest,
     )
+    from eventad.runtime.pipeline import OnnxBackend, run_clip
+
+    sub, span, stream_s = _span(clip, frames)
+    rate = span.shape[0] / stream_s
+    objects = float(np.mean([len(sub.boxes_at_frame(i)[0]) for i in range(sub.n_frames)]))
+    graph = measure_event_graph(span, bundle.manifest, source=f"{config} clip span")
+    options = BudgetOptions(precision="fp32", engine="total", fps=clip.fps, mode="batch",
+                            objects=int(round(objects)), power_modes=False).check()
+    model = model_spec_from_manifest(bundle.manifest)
+    work = estimate_work(model, options, graph)
+    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
+    res = run_clip(sub, OnnxBackend(bundle), bundle.config, decode=True)
+    measured = span.shape[0] / res.wall_s
+    lat = {k: float(np.sum(v)) / 1e3 / stream_s for k, v in res.latency_ms.items()}
+    return _prediction(config, "batch", rate, row, measured, work, {
+        "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
+        "objects_per_frame": objects, "measured_s_per_stream_s": lat,
+        "measured_with": "runtime/pipeline.run_clip (eventad run --mode batch)"})
+
+
+def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: float,
+           head_rate_ms: float | None) -> dict[str, Any]:
+    """Asynchronous runtime: work from its own counters on the span (with the frames' fusion
+    maps, so the counts are the run's), measured by run_clip_async at max speed."""
+    import numpy as np
+
+    from eventad.runtime.async_work import measure_async_work
+    from eventad.runtime.budget import (
+        BudgetOptions,
+        StreamLoad,
+        estimate_work,
+        evaluate_chip,
+        model_spec_from_manifest,
+    )
+    from eventad.runtime.pipeline import OnnxBackend
+    from eventad.runtime.preprocess import preprocess_frame
+    from eventad.runtime.realtime import RealtimeOptions, run_clip_async, stream_span
+
+    sub, span, _ = _span(clip, frames)
+    t0, t1 = stream_span(span["t"], sub.frame_times_us)
+    stream_s = (t1 - t0) / 1e6
+    rate = span.shape[0] / stream_s
+    objects = float(np.mean([len(sub.boxes_at_frame(i)[0]) for i in range(sub.n_frames)]))
+    backend = OnnxBackend(bundle)
+    img = bundle.config.image
+
+    def maps(i: int):
+        frame = preprocess_frame(sub.frame(i), img.input_height, img.input_width, img.mean,
+                                 img.std)
+        return backend.image(frame)[0]
+
+    mb_us = int(round(micro_batch_ms * 1000))
+    counted = measure_async_work(span, backend.gnn, bundle.config.graph.window_us,
+                                 micro_batch_us=mb_us, head_rate_ms=head_rate_ms,
+                                 frame_times_us=sub.frame_times_us, frame_maps=maps,
+                                 source=f"{config} clip span")
+    options = BudgetOptions(precision="fp32", engine="total", fps=clip.fps, mode="async",
+                            micro_batch_ms=micro_batch_ms, head_rate_ms=head_rate_ms,
+                            objects=int(round(objects)), power_modes=False).check()
+    model = model_spec_from_manifest(bundle.manifest)
+    work = estimate_work(model, options, async_work=counted)
+    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
+    opts = RealtimeOptions(micro_batch_us=mb_us, head_rate_ms=head_rate_ms, max_speed=True)
+    res = run_clip_async(sub, backend, bundle.config, opts)
+    s = res.summary()
+    measured = s["events_processed"] / res.wall_s
+    # per update: overhead + its counted MACs at the calibrated rate (+ CNN/head at frames and
+    # ticks), against the update latencies the run recorded
+    eff, peak = row["efficiency"], row["available_tops"] * 1e12
+    lat = row["latency"]
+    per_update = (np.asarray(counted.update_macs, np.float64) * 2 / (eff["gather"] * peak)
+                  + eff.get("update_overhead_us", 0.0) / 1e6
+                  + np.asarray(counted.update_is_frame) * lat["frame_ms"] / 1e3
+                  + np.asarray(counted.update_is_head_tick) * 2 * work.head_tick_macs
+                  / (eff["dense"] * peak)) * 1e3
+    got = np.array([u["latency_ms"] for u in res.updates])
+    latency = {"predicted_p50": float(np.percentile(per_update, 50)),
+               "measured_p50": float(np.percentile(got, 50)),
+               "predicted_p99": float(np.percentile(per_update, 99)),
+               "measured_p99": float(np.percentile(got, 99)),
+               "predicted_mean": float(per_update.mean()),
+               "measured_mean": float(got.mean())}
+    return _prediction(config, "async", rate, row, measured, work, {
+        "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
+        "objects_per_frame": objects, "updates": counted.updates,
+        "micro_batch_ms": micro_batch_ms, "head_rate_ms": head_rate_ms,
+        "counted_macs": counted.macs, "run_macs": res.macs,
+        "counters_match_run": counted.macs == res.macs,
+        "update_latency_ms": latency,
+        "measured_with": "runtime/realtime.run_clip_async, max speed "
+                         "(eventad run --mode async --max-speed)"})
+
+
+def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
+         modes: list[str], micro_batch_ms: float, head_rate_ms: float | None
+         ) -> dict[str, Any]:
     from eventad.runtime.bundle import load_bundle
     from eventad.runtime.calibrate import (
         CalibrateOptions,
@@ -86,56 +226,35 @@ def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path) -
         clip_window,
         write_host_profile,
     )
-    from eventad.runtime.pipeline import OnnxBackend, run_clip
+    from eventad.runtime.calibrate_async import measure_async
     from eventad.runtime.profiles import load_profile
 
     bundle = load_bundle(folder)
-    cfg = bundle.config
-    n = min(frames, clip.n_frames)
-    times = clip.frame_times_us[:n]
-    sub = dataclasses.replace(clip, frame_times_us=times, frame_paths=clip.frame_paths[:n])
-    t = clip.events["t"]
-    lo = np.searchsorted(t, times[0] - 1e6 / clip.fps, side="right")
-    hi = np.searchsorted(t, times[-1], side="right")
-    span_events = clip.events[lo:hi]
-    stream_s = n / clip.fps
-    rate = span_events.shape[0] / stream_s
-    objects = float(np.mean([len(sub.boxes_at_frame(i)[0]) for i in range(n)]))
-
     window = clip_window(clip.events, bundle.manifest["graph"]["window_us"])
-    meas = calibrate(CalibrateOptions.quick() if quick else CalibrateOptions(), bundle, window)
+    extra = []
+    if "async" in modes:
+        extra.append(lambda: measure_async(bundle, clip.events,
+                                           micro_batch_us=int(round(micro_batch_ms * 1000)),
+                                           segment_us=100_000 if quick else 250_000))
+    opts = CalibrateOptions.quick() if quick else CalibrateOptions()
+    meas = calibrate(opts, bundle, window, extra=extra)
     profile = load_profile(write_host_profile(tmp / f"host-{config}.toml", meas))
-    graph = measure_event_graph(span_events, bundle.manifest, source=f"{config} clip span")
-    options = BudgetOptions(precision="fp32", engine="total", fps=clip.fps,
-                            objects=int(round(objects)), power_modes=False).check()
-    model = model_spec_from_manifest(bundle.manifest)
-    work = estimate_work(model, options, graph)
-    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
-    util = row["binding_utilisation"]["normal"]
-    eff = row["efficiency"]
-    peak = row["available_tops"] * 1e12
-    pred_graph_s = 2 * work.graph_macs_per_event * rate / (eff["gather"] * peak)
-    pred_frame_s = 2 * work.frame_macs * clip.fps / (eff["dense"] * peak)
-
-    res = run_clip(sub, OnnxBackend(bundle), cfg, decode=True)
-    measured = span_events.shape[0] / res.wall_s
-    predicted = rate / util
-    lat = {k: float(np.sum(v)) / 1e3 / stream_s for k, v in res.latency_ms.items()}
-    return {
-        "config": config, "bundle": str(folder), "frames": n, "events": int(span_events.shape[0]),
-        "stream_s": stream_s, "stream_ev_per_s": rate, "objects_per_frame": objects,
-        "predicted_events_per_s": predicted, "measured_events_per_s": measured,
-        "prediction_error": predicted / measured - 1.0,
-        "within_target": abs(predicted / measured - 1.0) <= TARGET_ERROR,
-        "bound": row["bound"],
-        "predicted_s_per_stream_s": {"graph": pred_graph_s, "frame": pred_frame_s,
-                                     "binding": util},
-        "measured_s_per_stream_s": lat,
-        "graph_mflops_per_event": 2 * work.graph_macs_per_event / 1e6,
-        "host_profile": {"peak_tflops": row["available_tops"], "efficiency": eff,
-                         "measurements": [{"name": m.name, "gflop_or_gb_per_s": m.rate / 1e9,
-                                           "detail": m.detail} for m in meas]},
-    }
+    out: dict[str, Any] = {
+        "config": config, "bundle": str(folder),
+        "host_profile": {"peak_tflops": profile.headline.value,
+                         "measurements": [{"name": m.name, "rate_per_s": m.rate,
+                                           "detail": m.detail} for m in meas]}}
+    if "batch" in modes:
+        out["batch"] = _batch(config, bundle, clip, frames, profile)
+    if "async" in modes:
+        out["async"] = _async(config, bundle, clip, frames, profile, micro_batch_ms,
+                              head_rate_ms)
+    primary = "async" if "async" in modes else "batch"  # `eventad run --max-speed` is async
+    out["primary_mode"] = primary
+    for k in ("predicted_events_per_s", "measured_events_per_s", "prediction_error",
+              "within_target"):
+        out[k] = out[primary][k]
+    return out
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -146,6 +265,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise InputError("--configs", "", expected="tiny,paper or a subset", got=args.configs)
     if args.frames < 1:
         raise InputError("--frames", "", expected=">= 1", got=args.frames)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not modes or any(m not in ("batch", "async") for m in modes):
+        raise InputError("--modes", "", expected="batch,async or one of them", got=args.modes)
+    if not args.micro_batch_ms > 0 or args.head_rate_ms < 0:
+        raise InputError("--micro-batch-ms/--head-rate-ms", "", expected="> 0 / >= 0",
+                         got=(args.micro_batch_ms, args.head_rate_ms))
     with tempfile.TemporaryDirectory(prefix="eventad-bench-budget-") as d:
         tmp = Path(d)
         clip_dir = Path(args.clip) if args.clip else tmp / "clip"
@@ -153,20 +278,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             _cli("simulate", "--scenario", "rush-out", "--seed", "0", "--out", str(clip_dir))
         clip = read_clip(clip_dir)
         bundles = _bundles(args, configs, tmp)
-        results = [_one(c, bundles[c], clip, args.frames, args.quick_calibration, tmp)
-                   for c in configs]
+        results = [_one(c, bundles[c], clip, args.frames, args.quick_calibration, tmp, modes,
+                        args.micro_batch_ms, args.head_rate_ms or None) for c in configs]
     return {"kind": "budget", "clip": str(args.clip or "simulated rush-out seed 0"),
             "target_error": TARGET_ERROR, "configs": {r["config"]: r for r in results},
             "note": "host profile from calibration kernels only; nothing fitted to the run"}
 
 
 def format_human(result: dict[str, Any]) -> str:
-    lines = [f"{'config':<8} {'predicted ev/s':>15} {'measured ev/s':>14} {'error':>8}  "
-             "pred graph/frame s per s   meas graph/frame s per s"]
+    lines = [f"{'config':<8} {'mode':<6} {'predicted ev/s':>15} {'measured ev/s':>14} "
+             f"{'error':>8}  bound      notes"]
     for c, r in result["configs"].items():
-        p, m = r["predicted_s_per_stream_s"], r["measured_s_per_stream_s"]
-        frame_m = sum(m.get(k, 0.0) for k in ("preprocess", "cnn", "objects", "head"))
-        lines.append(f"{c:<8} {r['predicted_events_per_s']:15.4g} {r['measured_events_per_s']:14.4g}"
-                     f" {r['prediction_error']:+8.1%}  {p['graph']:.3g} / {p['frame']:.3g}"
-                     f"{'':14}{m.get('graph', 0.0):.3g} / {frame_m:.3g}")
+        for mode in ("batch", "async"):
+            if mode not in r:
+                continue
+            m = r[mode]
+            note = ""
+            if mode == "async":
+                lat = m["update_latency_ms"]
+                note = (f"update latency p50 predicted {lat['predicted_p50']:.3g} / measured "
+                        f"{lat['measured_p50']:.3g} ms; counters match run: "
+                        f"{m['counters_match_run']}")
+            lines.append(f"{c:<8} {mode:<6} {m['predicted_events_per_s']:15.4g} "
+                         f"{m['measured_events_per_s']:14.4g} {m['prediction_error']:+8.1%}  "
+                         f"{m['bound']:<10} {note}")
     return "\n".join(lines)

@@ -31,15 +31,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="profile name, a profile .toml path, a comma-separated list, or "
                              "'all' (default)")
     src = parser.add_mutually_exclusive_group()
-    src.add_argument("--events", metavar="FILE", help=".npz/.npy events file: rates measured on it")
+    src.add_argument("--events", metavar="FILE",
+                     help=".npz/.npy events file, or a clip folder (then also its frame times "
+                          "and objects per frame): rates measured on it")
     src.add_argument("--rate", type=float, metavar="EV_PER_S", help="a fixed event rate")
     parser.add_argument("--peak-rate", type=float, metavar="EV_PER_S",
                         help="with --rate: the peak rate (default: the same as --rate)")
     parser.add_argument("--window-us", type=int, default=10_000,
                         help="window for p50/p99/peak rates with --events (default 10000)")
     parser.add_argument("--fps", type=float, default=20.0, help="frame rate (default 20)")
-    parser.add_argument("--objects", type=int, default=10,
-                        help="tracked objects per frame (default 10)")
+    parser.add_argument("--objects", type=int, default=None,
+                        help="tracked objects per frame (default: the clip's mean with a clip "
+                             "folder, else 10)")
     parser.add_argument("--precision", choices=("int8", "fp16", "fp32"), default="int8",
                         help="chip figure to compare against, dense (default int8)")
     parser.add_argument("--engine", choices=("auto", "gpu", "total", "dla"), default="auto",
@@ -47,9 +50,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--degree", type=float, metavar="D",
                         help="mean edges per node for every layer (default: max_neighbors, or "
                              "measured with --measure-graph)")
-    parser.add_argument("--measure-graph", action="store_true",
-                        help="with --events: measure degree and nodes per event on the "
-                             "runtime's batch graphs (up to 16 windows)")
+    parser.add_argument("--mode", choices=("async", "batch"), default=None,
+                        help="runtime to budget: async (event-by-event updates; default) or "
+                             "batch (one graph per frame; default with --measure-graph)")
+    parser.add_argument("--micro-batch-ms", type=float, default=5.0,
+                        help="async: stream time per graph update (default 5)")
+    parser.add_argument("--head-rate-ms", type=float, default=5.0,
+                        help="async: anomaly head between frames every this many ms "
+                             "(0 = at frames only; default 5, as `eventad run --mode async`)")
+    meas = parser.add_mutually_exclusive_group()
+    meas.add_argument("--measure-graph", action="store_true",
+                      help="with --events: measure degree and nodes per event on the "
+                           "runtime's batch graphs (up to 16 windows)")
+    meas.add_argument("--measure-async", action="store_true",
+                      help="with --events: work per event per layer from the asynchronous "
+                           "runtime's counters, replaying the stream (--measure-seconds)")
+    parser.add_argument("--measure-seconds", type=float, default=2.0,
+                        help="with --measure-async: seconds of stream replayed (default 2)")
     parser.add_argument("--verdict-load", choices=("p99", "peak"), default="p99",
                         help="load a 'fits' verdict must survive (default p99)")
     parser.add_argument("--max-utilisation", type=float, default=1.0,
@@ -65,9 +82,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cal.add_argument("--out", metavar="FILE", help="calibrate: host profile .toml to write")
     cal.add_argument("--bundle", dest="cal_bundle", metavar="BUNDLE",
                      help="calibrate: also time this bundle's cnn.onnx/head.onnx and use its LUT")
+    cal.add_argument("--int8-bundle", dest="cal_int8_bundle", metavar="BUNDLE8",
+                     help="calibrate: also time this int8 bundle (eventad quantize): QDQ "
+                          "cnn/head, its int8 LUT, and with --clip its int8 graph stage")
     cal.add_argument("--clip", metavar="DIR",
                      help="calibrate (with --bundle): time the whole graph stage on one real "
-                          "window of this clip (its midpoint)")
+                          "window of this clip (its midpoint) and the asynchronous runtime's "
+                          "updates on the 250 ms before it")
     cal.add_argument("--quick", action="store_true",
                      help="calibrate: small sizes, 2 repeats (a few seconds)")
 
@@ -134,41 +155,101 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     mpath = Path(args.bundle) / "manifest.json"
     if args.peak_rate is not None and args.rate is None:
         raise InputError("--peak-rate", "only valid together with --rate")
-    if args.measure_graph and args.events is None:
-        raise InputError("--measure-graph", "only valid together with --events")
-    options = BudgetOptions(
-        precision=args.precision, engine=args.engine, fps=args.fps, objects=args.objects,
-        degree=args.degree, verdict_load=args.verdict_load, max_utilisation=args.max_utilisation,
-        lut_traffic=args.lut_traffic, power_modes=not args.no_power_modes,
-    ).check()
+    for flag, on in (("--measure-graph", args.measure_graph),
+                     ("--measure-async", args.measure_async)):
+        if on and args.events is None:
+            raise InputError(flag, "only valid together with --events")
+    mode = args.mode or ("batch" if args.measure_graph else "async")
+    if args.measure_async and mode != "async":
+        raise InputError("--measure-async", "measures the asynchronous runtime",
+                         expected="--mode async", got=f"--mode {mode}")
+    if args.head_rate_ms < 0:
+        raise InputError("--head-rate-ms", "", expected=">= 0 (0: frames only)",
+                         got=args.head_rate_ms)
+    if not args.measure_seconds > 0:
+        raise InputError("--measure-seconds", "", expected="> 0", got=args.measure_seconds)
     profiles = _profiles(args.chip)
-    stats = graph = None
+    stats = graph = async_work = None
+    events = frame_times = None
+    objects = 10 if args.objects is None else args.objects
+    objects_source = "given (--objects)" if args.objects is not None else "default 10"
     if args.events is not None:
-        from eventad.runtime.readers.npz import read_npz
         from eventad.runtime.stream_stats import event_rate_stats
 
-        width, height = _sensor(manifest, mpath)
-        events = read_npz(args.events, width, height)
+        events, frame_times, clip_objects = _read_stream(args.events, manifest, mpath)
+        if args.objects is None and clip_objects is not None:
+            objects, objects_source = clip_objects, f"measured: mean boxes per frame of {args.events}"
         rs = event_rate_stats(events["t"], args.window_us, source=args.events)
         load = StreamLoad.from_stats(rs, str(args.events))
         stats = rs.to_dict()
-        if args.measure_graph:
-            graph = measure_event_graph(events, manifest, source=str(args.events))
     elif args.rate is not None:
         load = StreamLoad.fixed(args.rate, args.peak_rate)
     else:
         load = StreamLoad.paper()
+    options = BudgetOptions(
+        precision=args.precision, engine=args.engine, fps=args.fps, objects=int(round(objects)),
+        degree=args.degree, verdict_load=args.verdict_load, max_utilisation=args.max_utilisation,
+        lut_traffic=args.lut_traffic, power_modes=not args.no_power_modes, mode=mode,
+        micro_batch_ms=args.micro_batch_ms, head_rate_ms=args.head_rate_ms or None,
+    ).check()
+    if args.measure_graph:
+        graph = measure_event_graph(events, manifest, source=str(args.events))
+    if args.measure_async:
+        async_work = _measure_async(args, events, frame_times, options)
     report = budget_report(manifest, load, profiles, options, graph=graph, source=str(mpath),
-                           stream=stats)
+                           stream=stats, async_work=async_work)
     report["bundle"] = str(args.bundle)
+    report["work"]["objects_source"] = objects_source
     if args.chart:
         report["chart"] = str(write_chart(report, args.chart))
     return report
 
 
+def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
+    """(events, frame times or None, mean objects per frame or None) of an events file or a
+    clip folder."""
+    width, height = _sensor(manifest, mpath)
+    if Path(path).is_dir():
+        import numpy as np
+
+        from eventad.runtime.clip import read_clip
+
+        clip = read_clip(path)
+        objects = float(np.mean([len(clip.boxes_at_frame(i)[0]) for i in range(clip.n_frames)])
+                        ) if clip.n_frames else None
+        return clip.events, np.asarray(clip.frame_times_us, np.int64), objects
+    from eventad.runtime.readers.npz import read_npz
+
+    return read_npz(path, width, height), None, None
+
+
+def _measure_async(args: argparse.Namespace, events, frame_times, options):
+    """Replay the first --measure-seconds of the stream through the bundle's incremental graph
+    branch (runtime/async_work.py). Without a clip, frames are assumed every 1 / fps s."""
+    import numpy as np
+
+    from eventad.runtime.async_work import measure_async_work
+    from eventad.runtime.bundle import load_bundle
+
+    bundle = load_bundle(args.bundle)
+    t = events["t"]
+    if t.size == 0:
+        raise InputError(args.events, "no events", field="t")
+    t_end = int(t[0] + args.measure_seconds * 1e6)
+    if frame_times is None:
+        frame_times = np.arange(int(t[0]), int(t[-1]) + 1, int(round(1e6 / options.fps)))
+    frame_times = frame_times[frame_times <= t_end]
+    part = events[:np.searchsorted(t, t_end, side="right")]
+    return measure_async_work(part, bundle.graph_network(), bundle.config.graph.window_us,
+                              micro_batch_us=int(round(options.micro_batch_ms * 1000)),
+                              head_rate_ms=options.head_rate_ms, frame_times_us=frame_times,
+                              t_end=max(t_end, int(part["t"][-1])), source=str(args.events))
+
+
 def write_chart(report: dict[str, Any], out: str | Path) -> Path:
     """PNG (matplotlib Agg): per chip row with a figure, bars of the required peak-equivalent
-    TOPS (required / sustained efficiency) at normal and p99 load and the available TOPS; log y."""
+    TOPS (required / sustained efficiency) at normal, p99 and peak load and the available TOPS;
+    log y."""
     path = Path(out)
     if path.suffix.lower() != ".png":
         raise InputError("--chart", "", expected="a .png path", got=str(out))
@@ -187,17 +268,18 @@ def write_chart(report: dict[str, Any], out: str | Path) -> Path:
     x = np.arange(len(rows))
     series = [("required, normal", [c["required_peak_tops"]["normal"] for c in rows], "#4c72b0"),
               ("required, p99", [c["required_peak_tops"]["p99"] for c in rows], "#dd8452"),
+              ("required, peak", [c["required_peak_tops"]["peak"] for c in rows], "#c44e52"),
               ("available", [c["available_tops"] for c in rows], "#55a868")]
     fig, ax = plt.subplots(figsize=(max(8.0, 0.55 * len(rows) + 3), 5.5))
     for k, (name, vals, colour) in enumerate(series):
-        ax.bar(x + (k - 1) * 0.27, vals, 0.27, label=name, color=colour)
+        ax.bar(x + (k - 1.5) * 0.2, vals, 0.2, label=name, color=colour)
     ax.set_yscale("log")
     ax.set_xticks(x, labels, rotation=70, ha="right", fontsize=7)
     ax.set_ylabel("TOPS / TFLOPS (1e12 ops/s)")
     load = report["stream"]["load"]
     ax.set_title(f"{report['work'].get('config', '?')}: {report['options']['precision']} dense; "
-                 f"load normal {load['normal_ev_per_s']:.3g} ev/s, p99 {load['p99_ev_per_s']:.3g}"
-                 " ev/s; required at sustained efficiency", fontsize=9)
+                 f"load normal {load['normal_ev_per_s']:.3g}, p99 {load['p99_ev_per_s']:.3g}, peak "
+                 f"{load['peak_ev_per_s']:.3g} ev/s; required at sustained efficiency", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(axis="y", which="both", alpha=0.3)
     fig.tight_layout()
@@ -220,28 +302,34 @@ def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
     if not args.out:
         raise InputError("--out", "calibrate needs --out FILE.toml")
     host_profile_path(args.out)
-    bundle = None
-    if args.cal_bundle:
-        from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.bundle import load_bundle
 
-        bundle = load_bundle(args.cal_bundle)
+    bundle = load_bundle(args.cal_bundle) if args.cal_bundle else None
+    int8_bundle = load_bundle(args.cal_int8_bundle) if args.cal_int8_bundle else None
     window = None
+    extra = []
+    opts = CalibrateOptions.quick() if args.quick else CalibrateOptions()
     if args.clip:
-        if bundle is None:
-            raise InputError("--clip", "only valid together with --bundle")
+        if bundle is None and int8_bundle is None:
+            raise InputError("--clip", "only valid together with --bundle or --int8-bundle")
         from eventad.runtime.calibrate import clip_window
         from eventad.runtime.clip import read_clip
 
-        window = clip_window(read_clip(args.clip).events, bundle.manifest["graph"]["window_us"])
-    opts = CalibrateOptions.quick() if args.quick else CalibrateOptions()
-    meas = calibrate(opts, bundle, window)
+        events = read_clip(args.clip).events
+        window = clip_window(events, (bundle or int8_bundle).manifest["graph"]["window_us"])
+        if bundle is not None:  # the asynchronous runtime is float only
+            from eventad.runtime.calibrate_async import measure_async
+
+            seg = 100_000 if args.quick else 250_000
+            extra.append(lambda: measure_async(bundle, events, segment_us=seg))
+    meas = calibrate(opts, bundle, window, int8_bundle=int8_bundle, extra=extra)
     path = write_host_profile(args.out, meas)
     prof = load_profile(path)
     return {
         "calibrate": str(path), "profile": prof.summary(),
         "measurements": [{"name": m.name, "work": m.work, "seconds": m.seconds,
                           "rate_per_s": m.rate, "detail": m.detail} for m in meas],
-        "assumptions": {a.name: a.value for a in prof.assumptions},
+        "assumptions": {a.key: a.value for a in prof.assumptions},
     }
 
 
@@ -269,14 +357,35 @@ def _format_list(result: dict[str, Any]) -> str:
                             rows))
 
 
+def _rate(v: float | None) -> str:
+    """events/s as 2.95M / 257k."""
+    if v is None:
+        return "-"
+    return f"{v / 1e6:.3g}M" if v >= 1e6 else f"{v / 1e3:.3g}k"
+
+
+def _latency(lat: dict[str, Any] | None, lvl: str) -> str:
+    """Mean latency at normal / verdict load ('-' when unknown, 'behind' when it falls behind)."""
+    if not lat:
+        return "-"
+    vals = ["behind" if lat["mean_ms"][k] is None else f"{lat['mean_ms'][k]:.3g}"
+            for k in ("normal", lvl)]
+    return " / ".join(vals)
+
+
 def format_human(result: dict[str, Any]) -> str:
     if "profiles" in result:
         return _format_list(result)
     if "calibrate" in result:
         lines = [f"wrote {result['calibrate']} ({result['profile']['display_name']})"]
         for m in result["measurements"]:
-            unit = "GB/s" if m["name"] == "bandwidth" else "GFLOP/s"
-            lines.append(f"  {m['name']:<10} {m['rate_per_s'] / 1e9:10.4g} {unit}  {m['detail']}")
+            if m["name"] == "update_overhead":
+                value, unit = 1e6 * m["seconds"] / m["work"], "us/update"
+            else:
+                value = m["rate_per_s"] / 1e9
+                unit = ("GB/s" if m["name"] == "bandwidth"
+                        else "GOP/s" if m["name"].endswith("int8") else "GFLOP/s")
+            lines.append(f"  {m['name']:<15} {value:10.4g} {unit:<9}  {m['detail']}")
         lines += [f"  {k} = {v:.4g}" for k, v in result["assumptions"].items()]
         return "\n".join(lines)
     load, work, opts = result["stream"]["load"], result["work"], result["options"]
@@ -288,6 +397,10 @@ def format_human(result: dict[str, Any]) -> str:
         f"({work['vs_paper_mflops_per_event']:.3g}x the paper's 8.732); frames "
         f"{work['frame_gflops_per_s']:.4g} GFLOPs/s at {work['fps']:g} fps, "
         f"{work['objects']} objects; degree {work['degree_source']}",
+        f"runtime: {work['mode']}"
+        + (f", {work['micro_batch_ms']:g} ms micro-batches, {work['updates_per_s']:.4g} updates/s, "
+           f"{work['head_ticks_per_s']:.4g} head ticks/s" if work["mode"] == "async" else "")
+        + f"; work from {work['work_source']}",
         f"precision {opts['precision']} dense, engine {opts['engine']}; need@eff = required / "
         f"sustained efficiency; verdict on the {lvl} load",
         "",
@@ -305,10 +418,12 @@ def format_human(result: dict[str, Any]) -> str:
             "-" if bw is None else f"{bw['utilisation']['normal']:.2f} / "
                                    f"{bw['utilisation'][lvl]:.2f}",
             c["bound"] or "-", c["verdict"],
+            _rate((c.get("max_events_per_s") or {}).get("events_per_s")),
+            _latency(c.get("latency"), lvl),
         ])
     lines += _table(["chip", "mode", "engine", f"TOPS normal/{lvl}", f"need@eff normal/{lvl}",
                      "avail", f"compute util normal/{lvl}", f"bw util normal/{lvl}", "bound",
-                     "verdict"],
+                     "verdict", "max ev/s", f"latency ms normal/{lvl}"],
                     rows)
     ref = result["paper_reference"]
     lines += ["", f"paper: {ref['mflops_per_event']} MFLOPs/event x {_num(ref['peak_ev_per_s'])} "
