@@ -267,19 +267,24 @@ def measure_matmul_int8(n: int, repeats: int, min_time_s: float = 0.0) -> Measur
                        f"{how} uint8 {n}x{n} x int8 {n}x{n} -> int32")
 
 
-def graph_runner(bundle, window: np.ndarray) -> tuple[Callable[[], Any], dict[str, int]]:
-    """(a call running GraphNetwork.run on ``window``, its counts); fusion maps from cnn.onnx
-    on a zero frame."""
+def zero_frame_maps(bundle) -> list[np.ndarray]:
+    """The 5 fusion maps [C, h, w] of the bundle's cnn.onnx on an all-zero frame (CPU)."""
     import onnxruntime as ort
 
-    if window.shape[0] == 0:
-        raise InputError("--clip", "the calibration window has no events", field="events")
     so = ort.SessionOptions()
     so.log_severity_level = 3
     cnn = ort.InferenceSession(str(bundle.file("cnn.onnx")), so,
                                providers=["CPUExecutionProvider"])
     outs = dict(zip([o.name for o in cnn.get_outputs()], cnn.run(None, _feed(cnn, {}))))
-    maps = [outs[f"fusion{i}"][0] for i in range(5)]
+    return [outs[f"fusion{i}"][0] for i in range(5)]
+
+
+def graph_runner(bundle, window: np.ndarray) -> tuple[Callable[[], Any], dict[str, int]]:
+    """(a call running GraphNetwork.run on ``window``, its counts); fusion maps from cnn.onnx
+    on a zero frame."""
+    if window.shape[0] == 0:
+        raise InputError("--clip", "the calibration window has no events", field="events")
+    maps = zero_frame_maps(bundle)
     gnn = bundle.graph_network()
     return (lambda: gnn.run(window, maps)), gnn.run(window, maps).counts
 

@@ -24,24 +24,8 @@ import time
 
 import numpy as np
 
-from eventad.runtime.calibrate import Measurement
+from eventad.runtime.calibrate import Measurement, zero_frame_maps
 from eventad.runtime.errors import InputError
-
-
-def zero_frame_maps(bundle) -> list[np.ndarray]:
-    """The 5 fusion maps [C, h, w] of cnn.onnx on an all-zero frame (onnxruntime, CPU)."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    cnn = ort.InferenceSession(str(bundle.file("cnn.onnx")), so,
-                               providers=["CPUExecutionProvider"])
-    feed = {}
-    for inp in cnn.get_inputs():
-        shape = [d if isinstance(d, int) else 1 for d in inp.shape]
-        feed[inp.name] = np.zeros(shape, np.float32)
-    outs = dict(zip([o.name for o in cnn.get_outputs()], cnn.run(None, feed), strict=True))
-    return [outs[f"fusion{i}"][0] for i in range(5)]
 
 
 def _timed_updates(gnn, events: np.ndarray, bounds: np.ndarray) -> tuple[int, int, float]:
