@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> dict:
     steps["run"] = _invoke(
         ["run", str(out / "bundle"), str(out / "clip"), "--out", str(out / "scores.jsonl")]
     )
-    say("[4/4] capacity on the chip profiles")
+    say("[4/4] capacity on the chip profiles (work from the async runtime's counters, 0.5 s)")
     steps["profile"] = _invoke(
         [
             "profile",
@@ -83,7 +83,10 @@ def run(args: argparse.Namespace) -> dict:
             "--chip",
             "all",
             "--events",
-            str(out / "clip" / "events.npz"),
+            str(out / "clip"),
+            "--measure-async",
+            "--measure-seconds",
+            "0.5",
         ]
     )
     return {"out": str(out), "wall_s": round(time.perf_counter() - t0, 2), **steps}
