@@ -33,6 +33,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from eventad.commands.cadence import add_cadence_arguments, cadence
 from eventad.runtime.errors import InputError
 
 HELP = "predicted (budget + host calibration) vs measured events/s of the batch runtime"
@@ -52,11 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", default="batch,async",
                    help="runtimes to validate: batch (eventad run), async (eventad run --mode "
                         "async --max-speed), or both (default)")
-    p.add_argument("--micro-batch-ms", type=float, default=5.0,
-                   help="async: micro-batch (default 5)")
-    p.add_argument("--head-rate-ms", type=float, default=5.0,
-                   help="async: head between frames every this many ms (0 = frames only; "
-                        "default 5)")
+    add_cadence_arguments(p)
 
 
 def _cli(*argv: str) -> None:
@@ -268,9 +265,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if not modes or any(m not in ("batch", "async") for m in modes):
         raise InputError("--modes", "", expected="batch,async or one of them", got=args.modes)
-    if not args.micro_batch_ms > 0 or args.head_rate_ms < 0:
-        raise InputError("--micro-batch-ms/--head-rate-ms", "", expected="> 0 / >= 0",
-                         got=(args.micro_batch_ms, args.head_rate_ms))
+    micro_batch_ms, head_rate_ms = cadence(args)
     with tempfile.TemporaryDirectory(prefix="eventad-bench-budget-") as d:
         tmp = Path(d)
         clip_dir = Path(args.clip) if args.clip else tmp / "clip"
@@ -279,7 +274,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         clip = read_clip(clip_dir)
         bundles = _bundles(args, configs, tmp)
         results = [_one(c, bundles[c], clip, args.frames, args.quick_calibration, tmp, modes,
-                        args.micro_batch_ms, args.head_rate_ms or None) for c in configs]
+                        micro_batch_ms, head_rate_ms) for c in configs]
     return {"kind": "budget", "clip": str(args.clip or "simulated rush-out seed 0"),
             "target_error": TARGET_ERROR, "configs": {r["config"]: r for r in results},
             "note": "host profile from calibration kernels only; nothing fitted to the run"}

@@ -18,6 +18,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from eventad.commands.cadence import add_cadence_arguments, cadence
 from eventad.runtime.errors import InputError
 
 HELP = "budget a bundle against chip profiles (required vs available TOPS, bandwidth, verdict)"
@@ -53,11 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("async", "batch"), default=None,
                         help="runtime to budget: async (event-by-event updates; default) or "
                              "batch (one graph per frame; default with --measure-graph)")
-    parser.add_argument("--micro-batch-ms", type=float, default=5.0,
-                        help="async: stream time per graph update (default 5)")
-    parser.add_argument("--head-rate-ms", type=float, default=5.0,
-                        help="async: anomaly head between frames every this many ms "
-                             "(0 = at frames only; default 5, as `eventad run --mode async`)")
+    add_cadence_arguments(parser)
     meas = parser.add_mutually_exclusive_group()
     meas.add_argument("--measure-graph", action="store_true",
                       help="with --events: measure degree and nodes per event on the "
@@ -163,9 +160,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.measure_async and mode != "async":
         raise InputError("--measure-async", "measures the asynchronous runtime",
                          expected="--mode async", got=f"--mode {mode}")
-    if args.head_rate_ms < 0:
-        raise InputError("--head-rate-ms", "", expected=">= 0 (0: frames only)",
-                         got=args.head_rate_ms)
+    micro_batch_ms, head_rate_ms = cadence(args)
     if not args.measure_seconds > 0:
         raise InputError("--measure-seconds", "", expected="> 0", got=args.measure_seconds)
     profiles = _profiles(args.chip)
@@ -190,7 +185,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         precision=args.precision, engine=args.engine, fps=args.fps, objects=int(round(objects)),
         degree=args.degree, verdict_load=args.verdict_load, max_utilisation=args.max_utilisation,
         lut_traffic=args.lut_traffic, power_modes=not args.no_power_modes, mode=mode,
-        micro_batch_ms=args.micro_batch_ms, head_rate_ms=args.head_rate_ms or None,
+        micro_batch_ms=micro_batch_ms, head_rate_ms=head_rate_ms,
     ).check()
     if args.measure_graph:
         graph = measure_event_graph(events, manifest, source=str(args.events))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from eventad.commands.cadence import add_cadence_arguments, cadence
+
 HELP = "run a bundle over a simulated clip or an events file; write per-object scores (JSONL)"
 
 
@@ -20,13 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a = p.add_argument_group("asynchronous mode (docs/async.md)")
     a.add_argument("--mode", choices=("batch", "async"), default="batch",
                    help="batch: one graph per frame (default); async: event-by-event updates")
-    a.add_argument("--micro-batch-ms", type=float, default=5.0,
-                   help="async: events per graph update, by duration (default 5)")
+    add_cadence_arguments(a)
     a.add_argument("--micro-batch-events", type=int, default=0,
                    help="async: also cap events per graph update (0 = by duration only)")
-    a.add_argument("--head-rate-ms", type=float, default=5.0,
-                   help="async: anomaly head between frames every this many ms "
-                        "(0 = at frames only; default 5)")
     a.add_argument("--max-speed", action="store_true",
                    help="async: process as fast as possible instead of at the events' timestamps")
     a.add_argument("--speed", type=float, default=1.0,
@@ -72,16 +70,12 @@ def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
     import json
 
     from eventad.runtime.atomic import atomic_path
-    from eventad.runtime.errors import InputError
     from eventad.runtime.realtime import RealtimeOptions, run_clip_async
 
-    if args.micro_batch_ms <= 0:
-        raise InputError("--micro-batch-ms", "", expected="> 0", got=args.micro_batch_ms)
-    if args.head_rate_ms < 0:
-        raise InputError("--head-rate-ms", "", expected=">= 0", got=args.head_rate_ms)
-    opts = RealtimeOptions(micro_batch_us=max(1, int(round(args.micro_batch_ms * 1000))),
+    micro_batch_ms, head_rate_ms = cadence(args)
+    opts = RealtimeOptions(micro_batch_us=max(1, int(round(micro_batch_ms * 1000))),
                            micro_batch_events=args.micro_batch_events,
-                           head_rate_ms=args.head_rate_ms or None, max_speed=args.max_speed,
+                           head_rate_ms=head_rate_ms, max_speed=args.max_speed,
                            speed=args.speed, queue_events=args.queue_events,
                            max_lag_ms=args.max_lag_ms, overload=args.overload)
     res = run_clip_async(clip, backend, cfg, opts, frame_policy=args.frame_policy)
