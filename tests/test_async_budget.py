@@ -285,6 +285,7 @@ def test_cli_calibrate_with_a_clip_measures_the_async_runtime(tiny_bundle, sim_c
     m = meas["update_overhead"]
     assert o.unit == "us" and o.value == pytest.approx(1e6 * m["seconds"] / m["work"], rel=1e-4)
     assert r["assumptions"]["async_gather_efficiency"] == pytest.approx(a.value)
+    assert [x.split(":")[0] for x in r["not_measured"]] == ["frame_int8", "graph_int8"]
     # the host's async factor is relative to its fp32 peak: not applied at int8
     model = model_spec_from_manifest(tiny_manifest())
     opts = BudgetOptions(precision="int8", engine="total", objects=3)

@@ -325,7 +325,22 @@ def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
         "measurements": [{"name": m.name, "work": m.work, "seconds": m.seconds,
                           "rate_per_s": m.rate, "detail": m.detail} for m in meas],
         "assumptions": {a.key: a.value for a in prof.assumptions},
+        "not_measured": _not_measured({m.name for m in meas}),
     }
+
+
+_HOW_TO_MEASURE = {
+    "frame": "the fp32 CNN + head: --bundle B",
+    "graph": "the fp32 graph stage on a real window: --bundle B --clip C",
+    "async_graph": "the asynchronous runtime's updates: --bundle B --clip C",
+    "frame_int8": "the int8 CNN + head: --int8-bundle B8 (written by eventad quantize)",
+    "graph_int8": "the int8 graph stage: --int8-bundle B8 --clip C",
+}
+
+
+def _not_measured(done: set[str]) -> list[str]:
+    """What this calibration skipped and the options that would measure it."""
+    return [f"{k}: {how}" for k, how in _HOW_TO_MEASURE.items() if k not in done]
 
 
 def _num(v: float | None, digits: int = 3) -> str:
@@ -382,6 +397,7 @@ def format_human(result: dict[str, Any]) -> str:
                         else "GOP/s" if m["name"].endswith("int8") else "GFLOP/s")
             lines.append(f"  {m['name']:<15} {value:10.4g} {unit:<9}  {m['detail']}")
         lines += [f"  {k} = {v:.4g}" for k, v in result["assumptions"].items()]
+        lines += [f"  not measured: {x}" for x in result.get("not_measured", [])]
         return "\n".join(lines)
     load, work, opts = result["stream"]["load"], result["work"], result["options"]
     lvl = opts["verdict_load"]
