@@ -233,6 +233,9 @@ def test_cli_profile_measure_async_on_a_clip(tiny_bundle, sim_clip, capsys):
     assert w["async_counters"]["events"] > 0
     assert w["graph_macs_per_event"] == pytest.approx(w["async_counters"]["macs_per_event"])
     assert w["objects_source"].startswith("measured")
+    from eventad.runtime.clip import read_clip
+
+    assert w["fps"] == read_clip(sim_clip).fps and "clip" in w["fps_source"]
     (row,) = r["chips"]
     assert row["latency"]["unit"] == "micro-batch" and row["max_events_per_s"]["events_per_s"] > 0
     assert any("async counters" in a for a in row["assumptions"])

@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --rate: the peak rate (default: the same as --rate)")
     parser.add_argument("--window-us", type=int, default=10_000,
                         help="window for p50/p99/peak rates with --events (default 10000)")
-    parser.add_argument("--fps", type=float, default=20.0, help="frame rate (default 20)")
+    parser.add_argument("--fps", type=float, default=None,
+                        help="frame rate (default: the clip's with a clip folder, else 20)")
     parser.add_argument("--objects", type=int, default=None,
                         help="tracked objects per frame (default: the clip's mean with a clip "
                              "folder, else 10)")
@@ -168,12 +169,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     events = frame_times = None
     objects = 10 if args.objects is None else args.objects
     objects_source = "given (--objects)" if args.objects is not None else "default 10"
+    fps = 20.0 if args.fps is None else args.fps
+    fps_source = "given (--fps)" if args.fps is not None else "default 20"
     if args.events is not None:
         from eventad.runtime.stream_stats import event_rate_stats
 
-        events, frame_times, clip_objects = _read_stream(args.events, manifest, mpath)
+        events, frame_times, clip_objects, clip_fps = _read_stream(args.events, manifest, mpath)
         if args.objects is None and clip_objects is not None:
             objects, objects_source = clip_objects, f"measured: mean boxes per frame of {args.events}"
+        if args.fps is None and clip_fps is not None:
+            fps, fps_source = clip_fps, f"the clip's ({args.events})"
         rs = event_rate_stats(events["t"], args.window_us, source=args.events)
         load = StreamLoad.from_stats(rs, str(args.events))
         stats = rs.to_dict()
@@ -182,7 +187,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     else:
         load = StreamLoad.paper()
     options = BudgetOptions(
-        precision=args.precision, engine=args.engine, fps=args.fps, objects=int(round(objects)),
+        precision=args.precision, engine=args.engine, fps=fps, objects=int(round(objects)),
         degree=args.degree, verdict_load=args.verdict_load, max_utilisation=args.max_utilisation,
         lut_traffic=args.lut_traffic, power_modes=not args.no_power_modes, mode=mode,
         micro_batch_ms=micro_batch_ms, head_rate_ms=head_rate_ms,
@@ -195,14 +200,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                            stream=stats, async_work=async_work)
     report["bundle"] = str(args.bundle)
     report["work"]["objects_source"] = objects_source
+    report["work"]["fps_source"] = fps_source
     if args.chart:
         report["chart"] = str(write_chart(report, args.chart))
     return report
 
 
 def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
-    """(events, frame times or None, mean objects per frame or None) of an events file or a
-    clip folder."""
+    """(events, frame times, mean objects per frame, fps) of a clip folder; (events, None, None,
+    None) of an events file."""
     width, height = _sensor(manifest, mpath)
     if Path(path).is_dir():
         import numpy as np
@@ -212,10 +218,10 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
         clip = read_clip(path)
         objects = float(np.mean([len(clip.boxes_at_frame(i)[0]) for i in range(clip.n_frames)])
                         ) if clip.n_frames else None
-        return clip.events, np.asarray(clip.frame_times_us, np.int64), objects
+        return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
     from eventad.runtime.readers.npz import read_npz
 
-    return read_npz(path, width, height), None, None
+    return read_npz(path, width, height), None, None, None
 
 
 def _measure_async(args: argparse.Namespace, events, frame_times, options):
