@@ -251,7 +251,7 @@ def test_bench_budget_reports_both_runtimes(tiny_bundle, sim_clip, capsys):
 
     assert main(["bench", "budget", "--configs", "tiny", "--bundle", f"tiny={tiny_bundle}",
                  "--clip", str(sim_clip), "--frames", "3", "--quick-calibration",
-                 "--json"]) == 0
+                 "--repeats", "2", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     t = r["configs"]["tiny"]
     assert t["primary_mode"] == "async"
@@ -262,12 +262,14 @@ def test_bench_budget_reports_both_runtimes(tiny_bundle, sim_clip, capsys):
             m["predicted_events_per_s"] / m["measured_events_per_s"] - 1)
         assert m["predicted_events_per_s"] == pytest.approx(
             m["stream_ev_per_s"] / m["predicted_s_per_stream_s"])
+        assert len(m["errors"]) == 2 and m["prediction_error"] == min(m["errors"])  # median
     a = t["async"]
     assert a["counters_match_run"] and a["counted_macs"] == a["run_macs"] > 0
     assert t["prediction_error"] == a["prediction_error"]
     names = {x["name"] for x in t["host_profile"]["measurements"]}
     assert {"graph", "frame", "async_graph", "update_overhead"} <= names
     assert main(["bench", "budget", "--modes", "gpu"]) == 2
+    assert main(["bench", "budget", "--repeats", "0"]) == 2
 
 
 def test_cli_calibrate_with_a_clip_measures_the_async_runtime(tiny_bundle, sim_clip, tmp_path,

@@ -54,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="runtimes to validate: batch (eventad run), async (eventad run --mode "
                         "async --max-speed), or both (default)")
     add_cadence_arguments(p)
+    p.add_argument("--repeats", type=int, default=1,
+                   help="calibrate-and-run trials per config; the median error is reported "
+                        "(default 1)")
 
 
 def _cli(*argv: str) -> None:
@@ -213,10 +216,9 @@ def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: floa
                          "(eventad run --mode async --max-speed)"})
 
 
-def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
-         modes: list[str], micro_batch_ms: float, head_rate_ms: float | None
-         ) -> dict[str, Any]:
-    from eventad.runtime.bundle import load_bundle
+def _trial(config: str, bundle, clip, frames: int, quick: bool, tmp: Path, modes: list[str],
+           micro_batch_ms: float, head_rate_ms: float | None) -> dict[str, Any]:
+    """One calibration (-> host profile) followed by the runs it predicts."""
     from eventad.runtime.calibrate import (
         CalibrateOptions,
         calibrate,
@@ -226,7 +228,6 @@ def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
     from eventad.runtime.calibrate_async import measure_async
     from eventad.runtime.profiles import load_profile
 
-    bundle = load_bundle(folder)
     window = clip_window(clip.events, bundle.manifest["graph"]["window_us"])
     extra = []
     if "async" in modes:
@@ -237,7 +238,6 @@ def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
     meas = calibrate(opts, bundle, window, extra=extra)
     profile = load_profile(write_host_profile(tmp / f"host-{config}.toml", meas))
     out: dict[str, Any] = {
-        "config": config, "bundle": str(folder),
         "host_profile": {"peak_tflops": profile.headline.value,
                          "measurements": [{"name": m.name, "rate_per_s": m.rate,
                                            "detail": m.detail} for m in meas]}}
@@ -246,11 +246,33 @@ def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
     if "async" in modes:
         out["async"] = _async(config, bundle, clip, frames, profile, micro_batch_ms,
                               head_rate_ms)
+    return out
+
+
+def _one(config: str, folder: Path, clip, frames: int, quick: bool, tmp: Path,
+         modes: list[str], micro_batch_ms: float, head_rate_ms: float | None, repeats: int = 1
+         ) -> dict[str, Any]:
+    """``repeats`` trials (calibration + runs each); per mode the trial with the median
+    prediction error is reported, every trial's error is listed (``errors``)."""
+    import numpy as np
+
+    from eventad.runtime.bundle import load_bundle
+
+    bundle = load_bundle(folder)
+    trials = [_trial(config, bundle, clip, frames, quick, tmp, modes, micro_batch_ms,
+                     head_rate_ms) for _ in range(repeats)]
+    out: dict[str, Any] = {"config": config, "bundle": str(folder), "repeats": repeats}
+    for mode in modes:
+        errs = [t[mode]["prediction_error"] for t in trials]
+        k = int(np.argsort(errs)[(len(errs) - 1) // 2])  # the median trial (lower for even n)
+        out[mode] = {**trials[k][mode], "errors": errs,
+                     "within_target_all": all(abs(e) <= TARGET_ERROR for e in errs)}
+        out.setdefault("host_profile", trials[k]["host_profile"])
     primary = "async" if "async" in modes else "batch"  # `eventad run --max-speed` is async
     out["primary_mode"] = primary
-    for k in ("predicted_events_per_s", "measured_events_per_s", "prediction_error",
-              "within_target"):
-        out[k] = out[primary][k]
+    for key in ("predicted_events_per_s", "measured_events_per_s", "prediction_error",
+                "within_target"):
+        out[key] = out[primary][key]
     return out
 
 
@@ -266,6 +288,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not modes or any(m not in ("batch", "async") for m in modes):
         raise InputError("--modes", "", expected="batch,async or one of them", got=args.modes)
     micro_batch_ms, head_rate_ms = cadence(args)
+    if args.repeats < 1:
+        raise InputError("--repeats", "", expected=">= 1", got=args.repeats)
     with tempfile.TemporaryDirectory(prefix="eventad-bench-budget-") as d:
         tmp = Path(d)
         clip_dir = Path(args.clip) if args.clip else tmp / "clip"
@@ -274,7 +298,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         clip = read_clip(clip_dir)
         bundles = _bundles(args, configs, tmp)
         results = [_one(c, bundles[c], clip, args.frames, args.quick_calibration, tmp, modes,
-                        micro_batch_ms, head_rate_ms) for c in configs]
+                        micro_batch_ms, head_rate_ms, args.repeats) for c in configs]
     return {"kind": "budget", "clip": str(args.clip or "simulated rush-out seed 0"),
             "target_error": TARGET_ERROR, "configs": {r["config"]: r for r in results},
             "note": "host profile from calibration kernels only; nothing fitted to the run"}
@@ -294,6 +318,8 @@ def format_human(result: dict[str, Any]) -> str:
                 note = (f"update latency p50 predicted {lat['predicted_p50']:.3g} / measured "
                         f"{lat['measured_p50']:.3g} ms; counters match run: "
                         f"{m['counters_match_run']}")
+            if len(m.get("errors", [])) > 1:
+                note += "; errors " + " ".join(f"{e:+.1%}" for e in m["errors"])
             lines.append(f"{c:<8} {mode:<6} {m['predicted_events_per_s']:15.4g} "
                          f"{m['measured_events_per_s']:14.4g} {m['prediction_error']:+8.1%}  "
                          f"{m['bound']:<10} {note}")
