@@ -152,7 +152,6 @@ def measure_async_work(
     cut = np.searchsorted(t, bounds, side="right")
     start = int(np.searchsorted(t, t0, side="right"))
     frame_index = {int(v): i for i, v in enumerate(frames.tolist())}
-    frame_set = set(frame_index)
     head_us = int(round(head_rate_ms * 1000)) if head_rate_ms is not None else 0
     first_frame = int(frames[(frames > t0)].min()) if np.any(frames > t0) else None
     n_ev, n_mac, is_frame, is_tick = [], [], [], []
@@ -162,7 +161,7 @@ def measure_async_work(
         prev = max(prev, stop)
         n_ev.append(stats.inserted)
         n_mac.append(stats.macs.total())
-        fr = b in frame_set
+        fr = b in frame_index
         if fr and frame_maps is not None:
             gnn.set_frame(frame_maps(frame_index[b]))
         is_frame.append(fr)
