@@ -4,9 +4,10 @@ Per config (default tiny and paper, random-init bundles exported into a temp fol
 with --bundle CONFIG=DIR), in one process:
 
 1. calibrate this host with that bundle (runtime/calibrate.py; with async, also
-   runtime/calibrate_async.py) -> host profile. The graph stage (batch) and the incremental
-   updates (async) are timed at the clip's midpoint: outside the first --frames frames when the
-   clip is long enough, but the same stream;
+   runtime/calibrate_async.py) before the runs and again after them; the host profile takes the
+   mean of the two (a shared host drifts). The graph stage (batch) and the incremental updates
+   (async) are timed at the clip's midpoint: outside the first --frames frames when the clip is
+   long enough, but the same stream;
 2. work on the span of the first --frames frames: batch graphs (budget.measure_event_graph) for
    the batch runtime; the asynchronous runtime's counters (async_work.measure_async_work, with
    the frames' fusion maps, so the counts equal the run's) for the async runtime;
@@ -30,6 +31,7 @@ import dataclasses
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -111,8 +113,9 @@ def _prediction(config: str, mode: str, rate: float, row: dict, measured: float,
             "efficiency": row["efficiency"], **extra}
 
 
-def _batch(config: str, bundle, clip, frames: int, profile) -> dict[str, Any]:
-    """Batch runtime: work from the batch graphs of the span, measured by run_clip."""
+def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, Any]]:
+    """Batch runtime: work from the batch graphs of the span, measured by run_clip now;
+    returns the prediction to make once the host profile is known."""
     import numpy as np
 
     from eventad.runtime.budget import (
@@ -133,28 +136,31 @@ def _batch(config: str, bundle, clip, frames: int, profile) -> dict[str, Any]:
                             objects=int(round(objects)), power_modes=False).check()
     model = model_spec_from_manifest(bundle.manifest)
     work = estimate_work(model, options, graph)
-    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     res = run_clip(sub, OnnxBackend(bundle), bundle.config, decode=True)
     measured = span.shape[0] / res.wall_s
     lat = {k: float(np.sum(v)) / 1e3 / stream_s for k, v in res.latency_ms.items()}
-    return _prediction(config, "batch", rate, row, measured, work, {
-        "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
-        "objects_per_frame": objects, "measured_s_per_stream_s": lat,
-        "measured_with": "runtime/pipeline.run_clip (eventad run --mode batch)"})
+
+    def finish(profile) -> dict[str, Any]:
+        row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
+        return _prediction(config, "batch", rate, row, measured, work, {
+            "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
+            "objects_per_frame": objects, "measured_s_per_stream_s": lat,
+            "measured_with": "runtime/pipeline.run_clip (eventad run --mode batch)"})
+
+    return finish
 
 
-def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: float,
-           head_rate_ms: float | None) -> dict[str, Any]:
+def _async(config: str, bundle, clip, frames: int, micro_batch_ms: float,
+           head_rate_ms: float | None) -> Callable[[Any], dict[str, Any]]:
     """Asynchronous runtime: work from its own counters on the span (with the frames' fusion
-    maps, so the counts are the run's), measured by run_clip_async at max speed."""
+    maps, so the counts are the run's), measured by run_clip_async at max speed now; returns
+    the prediction to make once the host profile is known."""
     import numpy as np
 
     from eventad.runtime.async_work import measure_async_work
     from eventad.runtime.budget import (
         BudgetOptions,
-        StreamLoad,
         estimate_work,
-        evaluate_chip,
         model_spec_from_manifest,
     )
     from eventad.runtime.pipeline import OnnxBackend
@@ -184,11 +190,24 @@ def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: floa
                             objects=int(round(objects)), power_modes=False).check()
     model = model_spec_from_manifest(bundle.manifest)
     work = estimate_work(model, options, async_work=counted)
-    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     opts = RealtimeOptions(micro_batch_us=mb_us, head_rate_ms=head_rate_ms, max_speed=True)
     res = run_clip_async(sub, backend, bundle.config, opts)
-    s = res.summary()
-    measured = s["events_processed"] / res.wall_s
+    measured = res.summary()["events_processed"] / res.wall_s
+    got = np.array([u["latency_ms"] for u in res.updates])
+    return lambda profile: _async_prediction(config, profile, work, options, model, rate,
+                                             measured, counted, got, res.macs, {
+        "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
+        "objects_per_frame": objects, "updates": counted.updates,
+        "micro_batch_ms": micro_batch_ms, "head_rate_ms": head_rate_ms})
+
+
+def _async_prediction(config: str, profile, work, options, model, rate: float, measured: float,
+                      counted, got, run_macs: int, extra: dict[str, Any]) -> dict[str, Any]:
+    import numpy as np
+
+    from eventad.runtime.budget import StreamLoad, evaluate_chip
+
+    row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     # per update: overhead + its counted MACs at the calibrated rate (+ CNN/head at frames and
     # ticks), against the update latencies the run recorded
     eff, peak = row["efficiency"], row["available_tops"] * 1e12
@@ -198,7 +217,6 @@ def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: floa
                   + np.asarray(counted.update_is_frame) * lat["frame_ms"] / 1e3
                   + np.asarray(counted.update_is_head_tick) * 2 * work.head_tick_macs
                   / (eff["dense"] * peak)) * 1e3
-    got = np.array([u["latency_ms"] for u in res.updates])
     latency = {"predicted_p50": float(np.percentile(per_update, 50)),
                "measured_p50": float(np.percentile(got, 50)),
                "predicted_p99": float(np.percentile(per_update, 99)),
@@ -206,19 +224,27 @@ def _async(config: str, bundle, clip, frames: int, profile, micro_batch_ms: floa
                "predicted_mean": float(per_update.mean()),
                "measured_mean": float(got.mean())}
     return _prediction(config, "async", rate, row, measured, work, {
-        "frames": sub.n_frames, "events": int(span.shape[0]), "stream_s": stream_s,
-        "objects_per_frame": objects, "updates": counted.updates,
-        "micro_batch_ms": micro_batch_ms, "head_rate_ms": head_rate_ms,
-        "counted_macs": counted.macs, "run_macs": res.macs,
-        "counters_match_run": counted.macs == res.macs,
+        **extra, "counted_macs": counted.macs, "run_macs": run_macs,
+        "counters_match_run": counted.macs == run_macs,
         "update_latency_ms": latency,
         "measured_with": "runtime/realtime.run_clip_async, max speed "
                          "(eventad run --mode async --max-speed)"})
 
 
+def _mean_measurements(before: list, after: list) -> list:
+    """Each measurement with the mean of its seconds in two calibrations (same work)."""
+    from eventad.runtime.calibrate import Measurement
+
+    by_name = {m.name: m for m in after}
+    return [Measurement(m.name, m.work, (m.seconds + by_name[m.name].seconds) / 2,
+                        m.detail + "; mean of the calibrations before and after the runs")
+            for m in before]
+
+
 def _trial(config: str, bundle, clip, frames: int, quick: bool, tmp: Path, modes: list[str],
            micro_batch_ms: float, head_rate_ms: float | None) -> dict[str, Any]:
-    """One calibration (-> host profile) followed by the runs it predicts."""
+    """Calibrate, run, calibrate again; predict with the mean of the two calibrations (a
+    shared host drifts: the bracket keeps calibration and run at the same time)."""
     from eventad.runtime.calibrate import (
         CalibrateOptions,
         calibrate,
@@ -235,17 +261,23 @@ def _trial(config: str, bundle, clip, frames: int, quick: bool, tmp: Path, modes
                                            micro_batch_us=int(round(micro_batch_ms * 1000)),
                                            segment_us=100_000 if quick else 250_000))
     opts = CalibrateOptions.quick() if quick else CalibrateOptions()
-    meas = calibrate(opts, bundle, window, extra=extra)
+    before = calibrate(opts, bundle, window, extra=extra)
+    finish = {}
+    if "batch" in modes:
+        finish["batch"] = _batch(config, bundle, clip, frames)
+    if "async" in modes:
+        finish["async"] = _async(config, bundle, clip, frames, micro_batch_ms, head_rate_ms)
+    after = calibrate(opts, bundle, window, extra=extra)
+    meas = _mean_measurements(before, after)
     profile = load_profile(write_host_profile(tmp / f"host-{config}.toml", meas))
     out: dict[str, Any] = {
         "host_profile": {"peak_tflops": profile.headline.value,
                          "measurements": [{"name": m.name, "rate_per_s": m.rate,
-                                           "detail": m.detail} for m in meas]}}
-    if "batch" in modes:
-        out["batch"] = _batch(config, bundle, clip, frames, profile)
-    if "async" in modes:
-        out["async"] = _async(config, bundle, clip, frames, profile, micro_batch_ms,
-                              head_rate_ms)
+                                           "rate_before": b.rate, "rate_after": a.rate,
+                                           "detail": m.detail}
+                                          for m, b, a in zip(meas, before, after, strict=True)]}}
+    for mode, fn in finish.items():
+        out[mode] = fn(profile)
     return out
 
 
