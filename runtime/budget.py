@@ -585,7 +585,7 @@ def select_compute(
 
 def _describe(name: str, a) -> str:
     tag = "assumption" if a.assumption else f"measured: {a.source}"
-    scope = f" [{a.precision}]" if getattr(a, "precision", None) else ""
+    scope = f" [{a.precision}]" if a.precision else ""
     unit = " us" if a.unit == "us" else ""
     return f"{name} {a.value:g}{unit}: profile{scope} ({tag})"
 
