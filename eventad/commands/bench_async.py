@@ -225,7 +225,7 @@ def lut_kernel_isolated(
 
     import numpy as np
 
-    from eventad.runtime.incremental_gnn import _csr_messages
+    from eventad.runtime.kernels import csr_messages as _csr_messages
 
     rng = np.random.default_rng(0)
     feats = np.maximum(rng.standard_normal((rows, c_in)), 0).astype(np.float32)
