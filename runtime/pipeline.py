@@ -19,6 +19,8 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -39,7 +41,7 @@ from eventad.runtime.head_state import (
 from eventad.runtime.objects import frame_objects, node_xy
 from eventad.runtime.preprocess import preprocess_image
 
-STAGES = ("preprocess", "cnn", "graph", "objects", "head", "total")
+STAGES = ("preprocess", "cnn", "graph", "objects", "head", "total", "period")
 
 
 class Backend(Protocol):
@@ -124,6 +126,7 @@ def run_clip(
     score: str = "prob",
     reset_every: int | None = None,
     published_eval: bool = False,
+    pipeline: bool = True,
 ) -> ClipResult:
     """Run the loop over every frame of ``clip``; see the module docstring.
 
@@ -133,7 +136,14 @@ def run_clip(
     the graph in batches of 6 (``PUBLISHED_TEST_BATCH``, one pooled structure, so a frame's
     newest-event voxel merges into the next frame's), the head state resets every batch, and
     only track ids 1..max_objects are scored. Default: one frame at a time, one continuous
-    stream, any positive track id (the ``max_objects`` lowest of a frame)."""
+    stream, any positive track id (the ``max_objects`` lowest of a frame).
+
+    ``pipeline``: preprocess and CNN of the next frame (batch) run on a second thread while
+    this one's graph, objects and head run (onnxruntime and the numba kernels release the GIL),
+    so the frame period approaches the slowest stage instead of the sum. The arithmetic is the
+    same either way, so the rows are identical; latency ``total`` is then measured from the
+    start of a frame's preprocessing to the end of its head step (waiting included) and
+    ``period`` is the wall time between consecutive frames' results."""
     check_score_mode(score)
     if reset_every is not None and (not isinstance(reset_every, int) or reset_every < 1):
         raise InputError("reset_every", "", expected="None or an integer >= 1", got=reset_every)
@@ -141,82 +151,143 @@ def run_clip(
     if published_eval and reset_every is None:
         reset_every = PUBLISHED_TEST_BATCH
     res = ClipResult()
-    g, img, a = cfg.graph, cfg.image, cfg.anomaly
-    width, height = cfg.sensor.width, cfg.sensor.height
+    img = cfg.image
     times = np.asarray(clip.frame_times_us, dtype=np.int64)
-    ev_t = clip.events["t"]
     states = TrackStates.from_config(cfg)
-    start_all = time.perf_counter()
-    for i0 in range(0, len(times), chunk):
-        frames = list(range(i0, min(i0 + chunk, len(times))))
+    starts = list(range(0, len(times), chunk))
+
+    def prepare(i0: int) -> tuple[list, float, float, float]:
+        """Preprocess + CNN of the chunk starting at frame i0: (images, t0, t1, t_cnn_end)."""
+        frames = range(i0, min(i0 + chunk, len(times)))
         t0 = time.perf_counter()
         inputs = [preprocess_image(clip.frame(i), img) for i in frames]
         t1 = time.perf_counter()
         images = [backend.image(x) for x in inputs]
-        t2 = time.perf_counter()
-        windows = []
-        for i in frames:
-            lo = np.searchsorted(ev_t, times[i] - g.window_us, side="right")
-            hi = np.searchsorted(ev_t, times[i], side="right")
-            windows.append(clip.events[lo:hi])
-        if chunk == 1:
-            outs = [backend.graph(windows[0], images[0][0])]
-        else:
-            outs = batched_graph(backend, windows, [m for m, _ in images])
-        t3 = time.perf_counter()
-        n = len(frames)
-        for b, i in enumerate(frames):
-            if reset_every is not None and i % reset_every == 0:
-                states.reset()
-            gout, det_cnn, window = outs[b], images[b][1], windows[b]
-            t3b = time.perf_counter()
-            ids, boxes = clip.boxes_at_frame(i)
-            ids = np.asarray(ids, dtype=np.int64)
-            last = gout.scale2
-            objs = frame_objects(
-                node_xy(last.pos, width, height),
-                last.feats,
-                np.asarray(boxes, np.float64).reshape(-1, 4),
-                ids,
-                width,
-                height,
-                a.max_objects,
-                a.nearest_nodes,
-                published_ids=published_eval,
+        return images, t0, t1, time.perf_counter()
+
+    start_all = time.perf_counter()
+    last_done = start_all
+    with (
+        ThreadPoolExecutor(1, thread_name_prefix="eventad-cnn") if pipeline else nullcontext() as ex
+    ):
+        ahead = ex.submit(prepare, starts[0]) if ex and starts else None
+        for k, i0 in enumerate(starts):
+            if ex:
+                images, t0, t1, t2 = ahead.result()
+                if k + 1 < len(starts):
+                    ahead = ex.submit(prepare, starts[k + 1])
+            else:
+                images, t0, t1, t2 = prepare(i0)
+            last_done = _frames_step(
+                clip,
+                backend,
+                cfg,
+                res,
+                states,
+                images,
+                (t0, t1, t2),
+                last_done,
+                frames=list(range(i0, min(i0 + chunk, len(times)))),
+                decode=decode,
+                score=score,
+                reset_every=reset_every,
+                published_eval=published_eval,
+                progress=progress,
             )
-            t4 = time.perf_counter()
-            scores = states.step(backend.head, objs, width, height)
-            t5 = time.perf_counter()
-            n_det = 0
-            if decode:
-                det = decode_detections([c + gm for c, gm in zip(det_cnn, gout.det)], width, height)
-                n_det = int(det.shape[0])
-            res.rows.extend(score_rows(scores, int(times[i]), i, score))
-            res.frames.append(
-                {
-                    "frame": i,
-                    "t_us": int(times[i]),
-                    "events": int(window.shape[0]),
-                    "objects": len(objs),
-                    "boxes": int(ids.size),
-                    "detections": n_det,
-                    "counts": gout.counts,
-                }
-            )
-            res.events += int(window.shape[0])
-            shared = {  # a batch's preprocessing, CNN and graph time, shared by its frames
-                "preprocess": (t1 - t0) / n,
-                "cnn": (t2 - t1) / n,
-                "graph": (t3 - t2) / n,
-            }
-            lat = {**shared, "objects": t4 - t3b, "head": t5 - t4}
-            lat["total"] = sum(shared.values()) + (time.perf_counter() - t3b)
-            for s_, v in lat.items():
-                res.latency_ms[s_].append(v * 1e3)
-            if progress:
-                progress(i + 1, len(times))
     res.wall_s = time.perf_counter() - start_all
     return res
+
+
+def _frames_step(
+    clip: ClipSource,
+    backend: Backend,
+    cfg: ModelConfig,
+    res: ClipResult,
+    states: TrackStates,
+    images: list,
+    stamps: tuple[float, float, float],
+    last_done: float,
+    *,
+    frames: list[int],
+    decode: bool,
+    score: str,
+    reset_every: int | None,
+    published_eval: bool,
+    progress: Callable[[int, int], None] | None,
+) -> float:
+    """Graph, objects, head and rows of one chunk of frames whose CNN outputs are ``images``;
+    appends to ``res`` and returns the time the chunk finished."""
+    g, a = cfg.graph, cfg.anomaly
+    width, height = cfg.sensor.width, cfg.sensor.height
+    times = np.asarray(clip.frame_times_us, dtype=np.int64)
+    ev_t = clip.events["t"]
+    t0, t1, t_cnn = stamps  # preprocess start, CNN start, CNN end (maybe on the other thread)
+    t2 = time.perf_counter()  # the graph starts now (after waiting for the CNN, if pipelined)
+    n = len(frames)
+    windows = []
+    for i in frames:
+        lo = np.searchsorted(ev_t, times[i] - g.window_us, side="right")
+        hi = np.searchsorted(ev_t, times[i], side="right")
+        windows.append(clip.events[lo:hi])
+    if n == 1:
+        outs = [backend.graph(windows[0], images[0][0])]
+    else:
+        outs = batched_graph(backend, windows, [m for m, _ in images])
+    t3 = time.perf_counter()
+    for b, i in enumerate(frames):
+        if reset_every is not None and i % reset_every == 0:
+            states.reset()
+        gout, det_cnn, window = outs[b], images[b][1], windows[b]
+        t3b = time.perf_counter()
+        ids, boxes = clip.boxes_at_frame(i)
+        ids = np.asarray(ids, dtype=np.int64)
+        last = gout.scale2
+        objs = frame_objects(
+            node_xy(last.pos, width, height),
+            last.feats,
+            np.asarray(boxes, np.float64).reshape(-1, 4),
+            ids,
+            width,
+            height,
+            a.max_objects,
+            a.nearest_nodes,
+            published_ids=published_eval,
+        )
+        t4 = time.perf_counter()
+        scores = states.step(backend.head, objs, width, height)
+        t5 = time.perf_counter()
+        n_det = 0
+        if decode:
+            det = decode_detections([c + gm for c, gm in zip(det_cnn, gout.det)], width, height)
+            n_det = int(det.shape[0])
+        res.rows.extend(score_rows(scores, int(times[i]), i, score))
+        res.frames.append(
+            {
+                "frame": i,
+                "t_us": int(times[i]),
+                "events": int(window.shape[0]),
+                "objects": len(objs),
+                "boxes": int(ids.size),
+                "detections": n_det,
+                "counts": gout.counts,
+            }
+        )
+        res.events += int(window.shape[0])
+        shared = {  # a batch's preprocessing, CNN and graph time, shared by its frames
+            "preprocess": (t1 - t0) / n,
+            "cnn": (t_cnn - t1) / n,
+            "graph": (t3 - t2) / n,
+        }
+        lat = {**shared, "objects": t4 - t3b, "head": t5 - t4}
+        done = time.perf_counter()
+        lat["total"] = (t3 - t0) / n + (done - t3b)  # waiting for the CNN included
+        lat["period"] = done - last_done
+        last_done = done
+        for s_, v in lat.items():
+            res.latency_ms[s_].append(v * 1e3)
+        if progress:
+            progress(i + 1, len(times))
+    return last_done
 
 
 def batched_graph(

@@ -1,0 +1,61 @@
+"""The pipelined batch loop (CNN of the next frame on a second thread) against the serial one.
+
+Both run the same arithmetic on the same inputs, so the rows must be identical, not close; the
+latency bookkeeping must still give one sample per frame and stage, with ``total`` covering the
+frame's own stages.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from eventad.runtime.bundle import load_bundle
+from eventad.runtime.pipeline import STAGES, OnnxBackend, run_clip
+from tests.conftest import synthetic_clip
+
+
+class FailingFrames:
+    """A clip whose frame ``bad`` cannot be read (the error must surface, not hang)."""
+
+    def __init__(self, bad: int) -> None:
+        self.base = synthetic_clip(n_frames=4)
+        self.width, self.height = self.base.width, self.base.height
+        self.events = self.base.events
+        self.frame_times_us = self.base.frame_times_us
+        self.bad = bad
+
+    def frame(self, i: int) -> np.ndarray:
+        if i == self.bad:
+            raise OSError(f"frame {i}: unreadable")
+        return self.base.frame(i)
+
+    def boxes_at_frame(self, i: int):
+        return self.base.boxes_at_frame(i)
+
+
+@pytest.mark.parametrize("published_eval", [False, True])
+def test_pipelined_rows_identical(tiny_bundle, published_eval):
+    b = load_bundle(tiny_bundle)
+    backend = OnnxBackend(b, threads=1)
+    clip = synthetic_clip(n_frames=7)
+    serial = run_clip(clip, backend, b.config, pipeline=False, published_eval=published_eval)
+    piped = run_clip(clip, backend, b.config, pipeline=True, published_eval=published_eval)
+    assert len(serial.rows) > 0
+    assert piped.rows == serial.rows  # exact: same inputs, same kernels
+    assert [f["counts"] for f in piped.frames] == [f["counts"] for f in serial.frames]
+    for res in (serial, piped):
+        for s in STAGES:
+            assert len(res.latency_ms[s]) == len(clip.frame_times_us), s
+        lat = res.latency_ms
+        for k in range(len(clip.frame_times_us)):
+            own = lat["objects"][k] + lat["head"][k] + lat["graph"][k]
+            assert lat["total"][k] >= own * (1 - 1e-9)
+            assert lat["period"][k] > 0
+
+
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_frame_error_propagates(tiny_bundle, pipeline):
+    b = load_bundle(tiny_bundle)
+    with pytest.raises(OSError, match="frame 2"):
+        run_clip(FailingFrames(bad=2), OnnxBackend(b, threads=1), b.config, pipeline=pipeline)
