@@ -112,6 +112,7 @@ def run(args: argparse.Namespace) -> dict:
         result = run_all(
             bundles,
             clip_dirs,
+            simulate_at=lambda w, h: simulate(0, tmp / f"rush-out-0-{w}x{h}", w, h),
             stream_s=args.stream_s,
             single_events=args.single_events,
             overload_s=overload_s,
@@ -158,6 +159,27 @@ def format_human(r: dict) -> str:
             f"{c['macs_per_event']['single_event_mean']:9.0f} "
             f"{c['achieved_gmacs_per_s']:7.2f} {100 * c['lut_fraction_of_peak']:6.1f}%"
         )
+        bt = c.get("events_per_s_by_threads", {})
+        model = c.get("scaling_model", {})
+        if bt:
+            lines.append(
+                "        50 ms by threads: "
+                + ", ".join(f"{k}: {v:.0f} ev/s" for k, v in bt.items())
+                + f" (identical: {c.get('identical_across_threads')}"
+                + (
+                    f"; Amdahl p {model['parallel_fraction']:.2f} -> "
+                    f"{model['speedup_12_cores']:.1f}x on 12 cores)"
+                    if "parallel_fraction" in model
+                    else ")"
+                )
+            )
+        sm = c.get("stage_ms")
+        if sm:
+            lines.append(
+                "        ms per 50 ms update: "
+                + ", ".join(f"{k} {v:.1f}" for k, v in sm.items() if k != "total")
+                + f"; total {sm['total']:.1f}"
+            )
         ov = c.get("overload")
         if ov:
             lines.append(
@@ -192,11 +214,12 @@ def _format_detection(r: dict) -> str:
 # --------------------------------------------------------------------------- measurements
 
 
-def simulate(seed: int, out):
-    """Write a simulated rush-out clip (3 s, 20 fps) and return its folder."""
+def simulate(seed: int, out, width: int = 320, height: int = 240):
+    """Write a simulated rush-out clip (3 s, 20 fps, ``width`` x ``height``); its folder."""
     from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
 
-    return write_clip(simulate_clip(ClipOptions(scenario="rush-out", seed=seed)), out)
+    opts = ClipOptions(scenario="rush-out", seed=seed, width=width, height=height)
+    return write_clip(simulate_clip(opts), out)
 
 
 def host_peak_gmacs(n: int = 2048, repeats: int = 5) -> float:
@@ -297,8 +320,18 @@ def throughput(
     sec0 = {c.key: c.seconds for c in convs}
     mac0 = gnn.macs.copy()
     rec: list = []
+    graph_s = _timed(gnn.graph, "update")
     wall = _feed(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     n = sum(r[1] for r in rec)
+    ups = max(len(rec), 1)
+    stage_ms = {"graph_build": 1e3 * graph_s[0] / ups}  # neighbour search, expiry, re-search
+    for c in convs:  # spline message kernels, per conv
+        stage = c.key.split(".")[0]
+        stage_ms[f"{stage}.spline"] = (
+            stage_ms.get(f"{stage}.spline", 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
+        )
+    stage_ms["other"] = 1e3 * wall / ups - sum(stage_ms.values())  # pooling, sampling, skip
+    stage_ms["total"] = 1e3 * wall / ups
     macs = gnn.macs.minus(mac0)
     lut_keys = [c.key for c in convs if not c.kernel]
     lut_macs = sum(
@@ -324,7 +357,76 @@ def throughput(
         "lut_gmacs_per_s": lut_macs / lut_s / 1e9 if lut_s else 0.0,
         "lut_layers": lut_keys,
         "window_events": gnn.graph.num_live,
+        "stage_ms": stage_ms,
+        "output_digest": _digest(gnn),
     }
+
+
+def _timed(obj, name: str) -> list[float]:
+    """Wrap ``obj.name`` so that its wall seconds accumulate in the returned one-item list."""
+    import time
+
+    acc = [0.0]
+    fn = getattr(obj, name)
+
+    def wrapped(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc[0] += time.perf_counter() - t0
+
+    setattr(obj, name, wrapped)
+    return acc
+
+
+def _digest(gnn) -> str:
+    """SHA-256 of every stage's node positions and features after the run (bitwise identity)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for i in range(len(gnn.net.stages)):
+        st = gnn.stage(i)
+        for a in (st.pos, st.feats):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def thread_scaling(
+    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int
+) -> dict:
+    """``throughput`` at 1 thread and at every core (numba kernels), the outputs compared
+    bitwise, and Amdahl's model from the two: parallel fraction p = (1 - t_n/t_1) / (1 - 1/n),
+    speedup(k) = 1 / ((1 - p) + p / k), for k = 12 (AGX Orin's Cortex-A78AE cores)."""
+    import os
+
+    import numba
+
+    n_max = min(os.cpu_count() or 1, numba.config.NUMBA_NUM_THREADS)
+    threads = sorted({1, n_max})
+    before = numba.get_num_threads()
+    runs = {}
+    try:
+        for k in threads:
+            numba.set_num_threads(k)
+            runs[str(k)] = throughput(net, events, window_us, micro_us, t_start, stream_us)
+    finally:
+        numba.set_num_threads(before)
+    digests = {r["output_digest"] for r in runs.values()}
+    model = {"threads_measured": threads}
+    if n_max > 1:
+        t1 = runs["1"]["wall_s"] / max(runs["1"]["events"], 1)
+        tn = runs[str(n_max)]["wall_s"] / max(runs[str(n_max)]["events"], 1)
+        p = max(0.0, min(1.0, (1 - tn / t1) / (1 - 1 / n_max)))
+        model.update(
+            parallel_fraction=p,
+            speedup_measured=t1 / tn,
+            speedup_12_cores=1 / ((1 - p) + p / 12),
+            events_per_s_12_cores_host_clock=runs["1"]["events_per_s"] / ((1 - p) + p / 12),
+        )
+    return {"threads": threads, "runs": runs, "identical": len(digests) == 1, "model": model}
 
 
 def constant_rate_events(
@@ -623,15 +725,18 @@ def run_all(
     seeds: list[int],
     batch_runtime: bool,
     graph: bool = True,
+    simulate_at=None,
 ) -> dict:
-    """Every measurement above; the JSON result."""
+    """Every measurement above; the JSON result.
+
+    Each config's stream is the seed-0 rush-out clip simulated at that config's sensor size
+    (``simulate_at(width, height)`` -> clip folder; clip_dirs[0] where the sizes match)."""
     from eventad.runtime.bundle import load_bundle
     from eventad.runtime.clip import read_clip
 
     peak = host_peak_gmacs()
     clip = read_clip(clip_dirs[0])
     ev = clip.events
-    t_mid = int(ev["t"][0] + 1_100_000)
     out: dict = {
         "host_peak_gmacs_per_s": peak,
         "stream": {
@@ -641,15 +746,35 @@ def run_all(
         },
         "configs": {},
     }
-    const = local = None
-    if graph:
-        const = constant_rate_events(500_000, 1_200_000, clip.width, clip.height)
-        local = constant_rate_events(
-            500_000, 1_200_000, clip.width, clip.height, blobs=4, noise=0.0
-        )
+    streams: dict = {}
+
+    def stream_at(width: int, height: int) -> dict:
+        """The clip stream and the two constant-rate streams at one sensor size (cached)."""
+        if (width, height) not in streams:
+            c = clip
+            if (c.width, c.height) != (width, height):
+                if simulate_at is None:
+                    raise ValueError(f"no clip at {width}x{height} (pass simulate_at)")
+                c = read_clip(simulate_at(width, height))
+            e = c.events
+            streams[width, height] = {
+                "events": e,
+                "t_mid": int(e["t"][0] + 1_100_000),
+                "const": constant_rate_events(500_000, 1_200_000, width, height),
+                "local": constant_rate_events(
+                    500_000, 1_200_000, width, height, blobs=4, noise=0.0
+                ),
+                "info": {
+                    "clip": f"rush-out seed 0 (simulated, {width}x{height})",
+                    "events": int(e.size),
+                    "mean_rate_hz": float(e.size / ((e["t"][-1] - e["t"][0]) / 1e6)),
+                },
+            }
+        return streams[width, height]
+
     out["constant_rate_stream"] = {
         "rate_hz": 500_000,
-        "events": int(const.size) if const is not None else 0,
+        "duration_us": 1_200_000,
         "blobs": 40,
         "noise": 0.1,
         "localized_blobs": 4,
@@ -660,13 +785,23 @@ def run_all(
         net = b.graph_network()
         window = b.config.graph.window_us
         stream_us = int(stream_s * 1e6)
-        runs = {
-            f"{m}ms": throughput(net, ev, window, m * 1000, t_mid, stream_us) for m in (1, 5, 50)
-        }
+        sm = stream_at(b.config.sensor.width, b.config.sensor.height)
+        ev, t_mid, const, local = sm["events"], sm["t_mid"], sm["const"], sm["local"]
+        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us)
+        runs = {f"{m}ms": throughput(net, ev, window, m * 1000, t_mid, stream_us) for m in (1, 5)}
+        runs["50ms"] = by_threads["runs"][str(max(by_threads["threads"]))]
         r5 = runs["5ms"]
         c = {
+            "stream": sm["info"],
             "window_us": window,
             "events_per_s": runs["50ms"]["events_per_s"],
+            "threads": max(by_threads["threads"]),
+            "events_per_s_by_threads": {
+                k: v["events_per_s"] for k, v in by_threads["runs"].items()
+            },
+            "identical_across_threads": by_threads["identical"],
+            "scaling_model": by_threads["model"],
+            "stage_ms": runs["50ms"]["stage_ms"],
             "events_per_s_by_micro_batch": {k: v["events_per_s"] for k, v in runs.items()},
             "batch_latency_ms": r5["latency_ms"],
             "throughput_runs": runs,
@@ -688,6 +823,7 @@ def run_all(
             "achieved_gmacs_per_s": r5["gmacs_per_s"],
             "lut_gmacs_per_s": r5["lut_gmacs_per_s"],
             "lut_fraction_of_peak": r5["lut_gmacs_per_s"] / peak if peak else 0.0,
+            "lut_fraction_of_peak_50ms": runs["50ms"]["lut_gmacs_per_s"] / peak if peak else 0.0,
         }
         st0 = net.stages[0]
         if st0.conv_a.mode == "lut":
