@@ -16,16 +16,16 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from eventad.runtime import int8
 from eventad.runtime.detection import dense_cells, dense_map
 from eventad.runtime.errors import InputError
 from eventad.runtime.graph import GraphParams, build_event_graph
+from eventad.runtime.kernels import basis_messages, csr_lut_terms, csr_messages, dst_csr
 from eventad.runtime.pooling import PoolResult, event_positions, grid_pool, reduce_features
 from eventad.runtime.sampling import sample_nodes
-from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+from eventad.runtime.spline import edge_attributes, spline_basis
 
 STAGES = ("conv1", "layer2", "layer3", "layer4", "layer5")
 
@@ -180,18 +180,46 @@ class GraphOutput:
     stages: list[GraphState] = field(default_factory=list)
 
 
+@dataclass(frozen=True, eq=False)
+class EdgeTerms:
+    """A stage graph's edges sorted by destination, with what its convs need per edge.
+
+    order: int64 [E] stable argsort of dst; ptr: int64 [N + 1] row pointers (node i's in-edges
+    are order[ptr[i]:ptr[i+1]]); src: int64 [E] = src[order]. Mode "lut": rows int64 [E] (LUT
+    row of each sorted edge); mode "kernel": index int64 [E, 4], weight float32 [E, 4] (basis).
+    """
+
+    order: np.ndarray
+    ptr: np.ndarray
+    src: np.ndarray
+    rows: np.ndarray | None = None
+    index: np.ndarray | None = None
+    weight: np.ndarray | None = None
+
+
 def edge_terms(
     pos: np.ndarray, src: np.ndarray, dst: np.ndarray, w: SplineWeights, width: int, height: int
-):
-    """What a stage's convs need per edge: LUT rows (mode "lut") or (basis index, weight)."""
-    dx = pos[src, 0] - pos[dst, 0]
-    dy = pos[src, 1] - pos[dst, 1]
+) -> EdgeTerms:
+    """What a stage's convs need: the dst-sorted CSR and per edge the LUT row (mode "lut") or
+    (basis index, weight) (mode "kernel"); computed once per graph, shared by its convs."""
     if w.mode == "lut":
-        return lut_index(dx, dy, w.radius)
+        order, ptr, s_sorted, rows = csr_lut_terms(pos, src, dst, w.radius)
+        return EdgeTerms(order, ptr, s_sorted, rows=rows)
+    order, ptr = dst_csr(dst, int(pos.shape[0]))
+    s_sorted = np.ascontiguousarray(np.asarray(src, np.int64)[order])
+    d_sorted = np.asarray(dst, np.int64)[order]
+    dx = pos[s_sorted, 0] - pos[d_sorted, 0]
+    dy = pos[s_sorted, 1] - pos[d_sorted, 1]
     index, weight = spline_basis(
         edge_attributes(dx, dy, width, height, w.max_offset), w.kernel_size
     )
-    return index, weight.astype(np.float32)
+    return EdgeTerms(
+        order,
+        ptr,
+        s_sorted,
+        index=np.ascontiguousarray(index, np.int64),
+        weight=np.ascontiguousarray(weight, np.float32),
+    )
 
 
 def spline_conv(
@@ -202,46 +230,38 @@ def spline_conv(
     w: SplineWeights,
     width: int,
     height: int,
-    terms=None,
+    terms: EdgeTerms | None = None,
 ) -> np.ndarray:
     """S(x) for node features x [N, C_in] on edges src -> dst; returns [N, C_out] float32.
 
     ``terms``: `edge_terms` of this graph, shared by the convs of a stage (computed if None).
+    out = (x R + b) + sum over node i's in-edges, in dst-sorted (stable) order, by the
+    dst-row kernels of runtime/kernels.py (parallel over rows; same bits for any thread count).
     """
     if not isinstance(w, SplineWeights):  # int8 layer (runtime/int8.py) computes itself
         return w.apply(x, pos, src, dst, width, height)
     n = x.shape[0]
-    out = x @ w.root + w.bias
+    out = np.ascontiguousarray(x @ w.root + w.bias, dtype=np.float32)
     if src.shape[0] == 0:
-        return out.astype(np.float32)
+        return out
     if terms is None:
         terms = edge_terms(pos, src, dst, w, width, height)
-    c_out = w.root.shape[1]
-    agg = np.zeros((n, c_out), dtype=np.float32)
     if w.mode == "lut":
-        _lut_messages(np.ascontiguousarray(x, dtype=np.float32), src, dst, terms, w.table, agg)
+        csr_messages(
+            np.ascontiguousarray(x, dtype=np.float32),
+            terms.src,
+            terms.rows,
+            terms.ptr,
+            np.ascontiguousarray(w.table, dtype=np.float32),
+            out,
+        )
     else:
-        index, weight = terms
+        c_out = w.root.shape[1]
         kk = w.table.shape[0]
-        z = (x @ w.table.transpose(1, 0, 2).reshape(x.shape[1], kk * c_out)).reshape(n * kk, c_out)
-        gathered = z[src[:, None] * kk + index]  # [E, 4, C_out]
-        np.add.at(agg, dst, np.einsum("ek,eko->eo", weight, gathered))
-    out += agg
-    return out.astype(np.float32, copy=False)
-
-
-@numba.njit(cache=True, nogil=True)
-def _lut_messages(x, src, dst, rows, table, agg):  # pragma: no cover - compiled
-    """agg[dst_e] += x[src_e] @ table[rows_e] for every edge e (one gather + one mat-vec)."""
-    c_in = x.shape[1]
-    c_out = table.shape[2]
-    for e in range(src.shape[0]):
-        s, d, r = src[e], dst[e], rows[e]
-        for c in range(c_in):
-            v = x[s, c]
-            if v != 0.0:
-                for o in range(c_out):
-                    agg[d, o] += v * table[r, c, o]
+        table = w.table.transpose(1, 0, 2).reshape(x.shape[1], kk * c_out)
+        z = np.ascontiguousarray(x @ table, dtype=np.float32).reshape(n * kk, c_out)
+        basis_messages(z, terms.src, terms.index, terms.weight, terms.ptr, kk, out)
+    return out
 
 
 def _relu(a: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ from functools import lru_cache
 import numba
 import numpy as np
 
+from eventad.runtime import threads
 from eventad.runtime.errors import InputError
 
 
@@ -209,6 +210,82 @@ def replay_search(
         head[y[i] * width + x[i]] = 0
 
 
+PARALLEL_MIN_EVENTS = 20_000  # batch windows below: the serial `search_insert`
+
+
+@numba.njit(cache=True, nogil=True)
+def pixel_lists(x, y, width, npix):  # pragma: no cover - compiled
+    """Events by pixel (stable counting sort): pixel q's events, oldest first, are
+    ``plist[pstart[q]:pstart[q + 1]]``. Returns (pstart int64 [npix + 1], plist int64 [N])."""
+    pstart = np.zeros(npix + 1, np.int64)
+    for i in range(x.shape[0]):
+        pstart[y[i] * width + x[i] + 1] += 1
+    for q in range(npix):
+        pstart[q + 1] += pstart[q]
+    fill = pstart[:-1].copy()
+    plist = np.empty(x.shape[0], np.int64)
+    for i in range(x.shape[0]):
+        q = y[i] * width + x[i]
+        plist[fill[q]] = i
+        fill[q] += 1
+    return pstart, plist
+
+
+@numba.njit(inline="always")
+def _search_window(
+    i, x, y, t, pstart, plist, pix_lo, width, height, dxs, dys, gate, k_max, depth, row
+):  # pragma: no cover - compiled
+    """`_search` of event i in the batch builder, read from the window's per-pixel lists.
+
+    The ring `search_insert` would hold for pixel q when i searches is q's newest ``depth``
+    events older than i: found by a binary search for i in q's list. Nothing is written but
+    ``row``, so events can search in parallel.
+    """
+    found = 0
+    for k in range(dxs.shape[0]):
+        if found == k_max:
+            break
+        xx = x[i] + dxs[k]
+        yy = y[i] + dys[k]
+        if xx < 0 or yy < 0 or xx >= width or yy >= height:
+            continue
+        q = yy * width + xx
+        a = pstart[q]
+        lo = a
+        hi = pstart[q + 1]
+        while lo < hi:  # first entry >= i
+            mid = (lo + hi) >> 1
+            if plist[mid] < i:
+                lo = mid + 1
+            else:
+                hi = mid
+        c = min(lo - a, depth)
+        floor = pix_lo[q]
+        for m in range(lo - 1, lo - 1 - c, -1):  # newest first
+            j = plist[m]
+            if j < floor or t[i] - t[j] > gate:
+                break
+            row[found] = j
+            found += 1
+            if found == k_max:
+                break
+    for k in range(found, k_max):
+        row[k] = -1
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def search_batch_parallel(
+    x, y, t, pstart, plist, pix_lo, width, height, dxs, dys, gate, k_max, depth, nbr
+):  # pragma: no cover - compiled
+    """nbr[i] of every event of a batch window, as `search_insert` from empty rings with
+    ``pix_lo`` gives it, in parallel over events (each reads the fixed lists, writes its row)."""
+    for i in numba.prange(x.shape[0]):
+        _search_window(
+            i, x, y, t, pstart, plist, pix_lo, width, height, dxs, dys, gate, k_max, depth,
+            nbr[i],
+        )  # fmt: skip
+
+
 def check_events(x: np.ndarray, y: np.ndarray, t: np.ndarray, params: GraphParams, source: str):
     """InputError unless x in [0, W), y in [0, H), t non-decreasing, equal lengths."""
     if not (x.shape == y.shape == t.shape) or x.ndim != 1:
@@ -253,14 +330,21 @@ def build_event_graph(
     npix = params.width * params.height
     pix_lo = np.zeros(npix, np.int64)
     fifo_cutoff(x, y, int(params.width), int(params.fifo_depth), pix_lo)
-    ring = np.empty((npix, depth), np.int64)
-    head = np.zeros(npix, np.int64)
     nbr = np.empty((n, k_max), np.int64)
     dxs, dys = spiral_offsets(params.radius_px)
-    search_insert(
-        x, y, t, 0, t, 0, 0, pix_lo, ring, head, int(params.width), int(params.height),
-        dxs, dys, int(params.time_gate_us), int(k_max), nbr,
-    )  # fmt: skip
+    if n >= PARALLEL_MIN_EVENTS and threads.apply() > 1:
+        pstart, plist = pixel_lists(x, y, int(params.width), npix)
+        search_batch_parallel(
+            x, y, t, pstart, plist, pix_lo, int(params.width), int(params.height), dxs, dys,
+            int(params.time_gate_us), int(k_max), int(depth), nbr,
+        )  # fmt: skip
+    else:
+        ring = np.empty((npix, depth), np.int64)
+        head = np.zeros(npix, np.int64)
+        search_insert(
+            x, y, t, 0, t, 0, 0, pix_lo, ring, head, int(params.width), int(params.height),
+            dxs, dys, int(params.time_gate_us), int(k_max), nbr,
+        )  # fmt: skip
     full = np.concatenate([idx[:, None], nbr], axis=1)  # self edge first, then visit order
     keep = full >= 0
     return full[keep], np.repeat(idx, keep.sum(axis=1))

@@ -15,7 +15,9 @@ Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/gnn.py
 - mode "lut":    per edge m_e = (q_src - z) LUT_q[row_e] (int32), summed over the edges into
                  each node in int32 (exact, order-free), dequantised once: s_x s_lut[c] sum_e m_e.
                  Edges are grouped by LUT row: one uint8 x int8 product per row with at least
-                 MIN_GEMM_EDGES edges, a direct int32 loop for the rows with fewer.
+                 MIN_GEMM_EDGES edges (onnxruntime's intra-op threads), a direct int32 loop for
+                 the rows with fewer; the int32 scatter into the nodes is split over threads by
+                 output channel (exact, so the same bits for any thread count).
 - mode "kernel": z = (q - z) [R | K_0 | ... | K_24] in one int32 product, dequantised, then the
                  four basis weights per edge (float32) and the edge sum (float32).
 The root term is dequantised with its own scales; the bias stays float32.
@@ -35,6 +37,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from eventad.runtime import kernels, threads
+from eventad.runtime.kernels import basis_messages, dst_csr
 from eventad.runtime.qdq_cpu import varint
 from eventad.runtime.spline import edge_attributes, spline_basis
 
@@ -297,25 +301,33 @@ class Int8SplineWeights:
             out = y[:, :c_out].astype(np.float32) * self._fused_scale[:c_out] + self.bias
             if src.shape[0] == 0:
                 return out.astype(np.float32)
-            index, weight = _edge_basis(
+            ptr, src_d, index, weight = _edge_basis(
                 pos, src, dst, width, height, self.max_offset, self.kernel_size
             )
             kk = self.table_q.shape[0]
             z = np.ascontiguousarray(y[:, c_out:]).reshape(n * kk, c_out)
             agg = np.zeros((n, c_out), dtype=np.float32)
-            _kernel_messages(z, src, dst, index, weight, kk, agg)
+            basis_messages(z, src_d, index, weight, ptr, kk, agg)
             return (out + agg * (s_x * self.table_scale)).astype(np.float32)
         out = mm(q, self.root_q, zp).astype(np.float32) * (s_x * self.root_scale) + self.bias
         if src.shape[0] == 0:
             return out.astype(np.float32)
         g = _lut_groups(pos, src, dst, self.radius)
         agg = np.zeros((n, c_out), dtype=np.int32)
+        blocks = _channel_blocks(src.shape[0] * self.table_q.shape[1], c_out)
+        ys, ds = [], []
         for r in g.big_rows:  # one int8 product per LUT row
             s, e = g.starts[r], g.starts[r + 1]
             y = mm(_gather_rows(q, g.src_sorted[s:e]), self._tables[r], zp)
-            _scatter_add(agg, g.dst_sorted[s:e], y)
+            if blocks <= 1:
+                scatter_add_int32(agg, g.dst_sorted[s:e], y)
+            else:  # one parallel scatter of every product (a launch per row costs more)
+                ys.append(y)
+                ds.append(g.dst_sorted[s:e])
+        if ys:
+            scatter_add_int32(agg, np.concatenate(ds), np.concatenate(ys), blocks)
         if g.small_rows.size:  # rows with few edges: a direct int32 loop beats a call
-            _lut_rows_int32(
+            lut_rows_int32(
                 q,
                 np.int32(zp),
                 g.src_sorted,
@@ -324,6 +336,7 @@ class Int8SplineWeights:
                 g.small_rows,
                 self.table_q,
                 agg,
+                blocks,
             )
         return (out + agg.astype(np.float32) * (s_x * self.table_scale)).astype(np.float32)
 
@@ -331,7 +344,7 @@ class Int8SplineWeights:
 # ---- per-graph edge terms, shared by the two convs of a stage -----------------------------
 
 
-MIN_GEMM_EDGES = 128  # a LUT row with fewer edges is done by `_lut_rows_int32`
+MIN_GEMM_EDGES = 128  # a LUT row with fewer edges is done by the direct loop (`lut_rows_int32`)
 
 
 @dataclass(frozen=True, eq=False)
@@ -414,7 +427,13 @@ def _edge_basis(pos, src, dst, width: int, height: int, max_offset: float, kerne
         index, weight = spline_basis(
             edge_attributes(dx, dy, width, height, max_offset), kernel_size
         )
-        return np.ascontiguousarray(index), weight.astype(np.float32)
+        order, ptr = dst_csr(dst, int(pos.shape[0]))
+        return (
+            ptr,
+            np.ascontiguousarray(np.asarray(src, np.int64)[order]),
+            np.ascontiguousarray(index[order]),
+            np.ascontiguousarray(weight[order], dtype=np.float32),
+        )
 
     return _BASIS_CACHE.get(
         pos, src, dst, ("kernel", width, height, max_offset, kernel_size), compute
@@ -458,42 +477,82 @@ def _gather_rows(q, index):  # pragma: no cover - compiled
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _scatter_add(agg, dst, msgs):  # pragma: no cover - compiled
-    """agg[dst[e]] += msgs[e] (int32: exact in any order)."""
+def _channel_blocks(work: int, c_out: int) -> int:
+    """Output-channel blocks of the int32 scatter: 1 (serial) below the kernels' parallel
+    threshold of ``work`` multiply-adds, else one per thread (at most C_out)."""
+    if work * c_out < kernels.PARALLEL_MIN_MACS:
+        return 1
+    return max(1, min(threads.apply(), c_out))
+
+
+@numba.njit(inline="always")
+def _scatter_block(agg, dst, msgs, o0, o1):  # pragma: no cover - compiled
     for e in range(dst.shape[0]):
         d = dst[e]
-        for o in range(msgs.shape[1]):
+        if d < 0:  # padding
+            continue
+        for o in range(o0, o1):
             agg[d, o] += msgs[e, o]
 
 
 @numba.njit(cache=True, nogil=True)
-def _lut_rows_int32(q, zp, src, dst, starts, rows, table, agg):  # pragma: no cover - compiled
-    """agg[dst_e] += (q[src_e] - zp) @ table[r] in int32, for the edges of the LUT rows ``rows``."""
+def _scatter_serial(agg, dst, msgs):  # pragma: no cover - compiled
+    _scatter_block(agg, dst, msgs, 0, msgs.shape[1])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _scatter_parallel(agg, dst, msgs, blocks):  # pragma: no cover - compiled
+    c = msgs.shape[1]
+    for b in numba.prange(blocks):
+        _scatter_block(agg, dst, msgs, b * c // blocks, (b + 1) * c // blocks)
+
+
+def scatter_add_int32(agg, dst, msgs, blocks: int = 1) -> None:
+    """agg[dst[e]] += msgs[e] for dst[e] >= 0 (int32: exact in any order, so any split gives
+    the same bits).
+
+    ``blocks`` > 1: output channels split into that many blocks, one thread each (every thread
+    streams all messages and writes only its channels: no two threads write one element).
+    """
+    if blocks <= 1:
+        _scatter_serial(agg, dst, msgs)
+    else:
+        _scatter_parallel(agg, dst, msgs, blocks)
+
+
+@numba.njit(inline="always")
+def _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, o0, o1):  # pragma: no cover
     c_in = q.shape[1]
-    c_out = table.shape[2]
     for r in rows:
         for e in range(starts[r], starts[r + 1]):
             s, d = src[e], dst[e]
             for c in range(c_in):
                 v = np.int32(q[s, c]) - zp
                 if v != 0:
-                    for o in range(c_out):
+                    for o in range(o0, o1):
                         agg[d, o] += v * np.int32(table[r, c, o])
 
 
 @numba.njit(cache=True, nogil=True)
-def _kernel_messages(z, src, dst, index, weight, kk, agg):  # pragma: no cover - compiled
-    """agg[dst_e] += sum_j weight[e, j] z[src_e kk + index[e, j]] (z int32, agg float32)."""
-    for e in range(src.shape[0]):
-        base = src[e] * kk
-        d = dst[e]
-        for j in range(index.shape[1]):
-            w = weight[e, j]
-            if w != 0.0:
-                row = base + index[e, j]
-                for o in range(z.shape[1]):
-                    agg[d, o] += w * np.float32(z[row, o])
+def _lut_rows_serial(q, zp, src, dst, starts, rows, table, agg):  # pragma: no cover
+    _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, 0, agg.shape[1])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _lut_rows_parallel(q, zp, src, dst, starts, rows, table, agg, blocks):  # pragma: no cover
+    c = agg.shape[1]
+    for b in numba.prange(blocks):
+        _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, b * c // blocks,
+                        (b + 1) * c // blocks)  # fmt: skip
+
+
+def lut_rows_int32(q, zp, src, dst, starts, rows, table, agg, blocks: int = 1) -> None:
+    """agg[dst_e] += (q[src_e] - zp) @ table[r] in int32, for the edges of the LUT rows ``rows``
+    (exact; ``blocks`` > 1: output channels split over threads as in `scatter_add_int32`)."""
+    if blocks <= 1:
+        _lut_rows_serial(q, zp, src, dst, starts, rows, table, agg)
+    else:
+        _lut_rows_parallel(q, zp, src, dst, starts, rows, table, agg, blocks)
 
 
 class Int8Linear:

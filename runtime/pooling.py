@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from eventad.runtime import threads
+
 END = np.float32(0.9999999)  # DAGr's grid_cluster end for x, y and t (float32 0.99999988)
 POS_EPS = np.float32(1e-5)  # added to the mean before flooring onto the pixel grid
 
@@ -190,12 +192,56 @@ def grid_pool(
     )
 
 
+@numba.njit(inline="always")
+def _segment_max_row(values, order, starts, out, m):  # pragma: no cover - compiled
+    lo = starts[m]
+    hi = starts[m + 1] if m + 1 < starts.shape[0] else order.shape[0]
+    for c in range(values.shape[1]):
+        out[m, c] = values[order[lo], c]
+    for k in range(lo + 1, hi):
+        i = order[k]
+        for c in range(values.shape[1]):
+            v = values[i, c]
+            if v > out[m, c] or v != v:  # NaN propagates (np.maximum)
+                out[m, c] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_max_serial(values, order, starts, out):  # pragma: no cover - compiled
+    for m in range(starts.shape[0]):
+        _segment_max_row(values, order, starts, out, m)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _segment_max_parallel(values, order, starts, out):  # pragma: no cover - compiled
+    for m in numba.prange(starts.shape[0]):
+        _segment_max_row(values, order, starts, out, m)
+
+
+PARALLEL_MIN_VALUES = 1 << 18  # member values below which max pooling stays on one thread
+
+
+def segment_max(values: np.ndarray, order: np.ndarray, starts: np.ndarray, out: np.ndarray):
+    """out[m] = per channel max of values [N, C] (any float dtype) over the members
+    order[starts[m]:starts[m+1]]: ``np.maximum.reduceat(values[order], starts)`` without the
+    gather, parallel over pooled nodes (a max is exact: same bits for any thread count)."""
+    if starts.shape[0] == 0:
+        return
+    if values.size >= PARALLEL_MIN_VALUES and threads.apply() > 1:
+        _segment_max_parallel(values, order, starts, out)
+    else:
+        _segment_max_serial(values, order, starts, out)
+
+
 def reduce_features(features: np.ndarray, pool: PoolResult, reduce: str) -> np.ndarray:
     """Per pooled node, the max or (float32 sequential) mean of its members' features [N, C]."""
     if pool.num_nodes == 0:
         return np.zeros((0, features.shape[1]), dtype=features.dtype)
     if reduce == "max":
-        return np.maximum.reduceat(features[pool.order], pool.starts, axis=0)
+        values = np.ascontiguousarray(features)
+        out = np.empty((pool.num_nodes, features.shape[1]), values.dtype)
+        segment_max(values, pool.order, pool.starts, out)
+        return out
     if reduce == "mean":
         return scatter_mean_f32(features, pool.cluster, pool.counts)
     raise ValueError(f"reduce must be 'max' or 'mean', got {reduce!r}")

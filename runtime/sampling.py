@@ -15,32 +15,56 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from eventad.runtime import threads
 from eventad.runtime.errors import InputError
 
 
-@numba.njit(cache=True, nogil=True)
-def _sample(fmap, x, y, sx, sy, out):  # pragma: no cover - compiled
+@numba.njit(inline="always")
+def _sample_one(fmap, x, y, sx, sy, out, i):  # pragma: no cover - compiled
     c, h, w = fmap.shape
+    fx = x[i] * sx
+    fy = y[i] * sy
+    x0 = min(max(int(np.floor(fx)), 0), w - 1)
+    y0 = min(max(int(np.floor(fy)), 0), h - 1)
+    x1 = min(x0 + 1, w - 1)
+    y1 = min(y0 + 1, h - 1)
+    ax = fx - x0
+    ay = fy - y0
+    w00 = (1 - ax) * (1 - ay)
+    w01 = ax * (1 - ay)
+    w10 = (1 - ax) * ay
+    w11 = ax * ay
+    for k in range(c):
+        out[i, k] = (
+            fmap[k, y0, x0] * w00
+            + fmap[k, y0, x1] * w01
+            + fmap[k, y1, x0] * w10
+            + fmap[k, y1, x1] * w11
+        )
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_serial(fmap, x, y, sx, sy, out):  # pragma: no cover - compiled
     for i in range(x.shape[0]):
-        fx = x[i] * sx
-        fy = y[i] * sy
-        x0 = min(max(int(np.floor(fx)), 0), w - 1)
-        y0 = min(max(int(np.floor(fy)), 0), h - 1)
-        x1 = min(x0 + 1, w - 1)
-        y1 = min(y0 + 1, h - 1)
-        ax = fx - x0
-        ay = fy - y0
-        w00 = (1 - ax) * (1 - ay)
-        w01 = ax * (1 - ay)
-        w10 = (1 - ax) * ay
-        w11 = ax * ay
-        for k in range(c):
-            out[i, k] = (
-                fmap[k, y0, x0] * w00
-                + fmap[k, y0, x1] * w01
-                + fmap[k, y1, x0] * w10
-                + fmap[k, y1, x1] * w11
-            )
+        _sample_one(fmap, x, y, sx, sy, out, i)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _sample_parallel(fmap, x, y, sx, sy, out):  # pragma: no cover - compiled
+    for i in numba.prange(x.shape[0]):
+        _sample_one(fmap, x, y, sx, sy, out, i)
+
+
+PARALLEL_MIN_VALUES = 1 << 16  # nodes x channels below which sampling stays on one thread
+
+
+def _sample(fmap, x, y, sx, sy, out) -> None:
+    """out[i] = bilinear sample of fmap [C, h, w] at (x[i] sx, y[i] sy); nodes are independent,
+    so the parallel build (over nodes) gives the same bits as the serial one."""
+    if out.size >= PARALLEL_MIN_VALUES and threads.apply() > 1:
+        _sample_parallel(fmap, x, y, sx, sy, out)
+    else:
+        _sample_serial(fmap, x, y, sx, sy, out)
 
 
 def bilinear_sample(
@@ -95,6 +119,9 @@ def sample_nodes(
             expected=f"[B, C, h, w] maps with B > {int(frames.max())} for {n} nodes",
             got=f"maps {tuple(fmap.shape)}, frames {frames.shape}",
         )
+    if frames[0] == frames[-1] and np.all(frames == frames[0]):  # one frame: no masks
+        _sample(np.ascontiguousarray(maps[frames[0]], np.float32), mx, my, 1.0, 1.0, out)
+        return out
     for b in np.unique(frames).tolist():
         sel = frames == b
         res = np.empty((int(sel.sum()), c), np.float32)

@@ -41,7 +41,8 @@ def test_cli_quick_calibrate_writes_a_valid_host_profile(tmp_path, capsys):
     assert prof.memory.bandwidth.value == pytest.approx(rates["bandwidth"] / 1e9, rel=1e-5)
     gather = prof.assumption("gather_efficiency")
     assert gather is not None and not gather.assumption
-    assert gather.value == pytest.approx(rates["lut"] / rates["dense"], rel=1e-4)
+    # capped at 1 (runtime/calibrate.py): the parallel LUT kernel can beat a quick dense sample
+    assert gather.value == pytest.approx(min(rates["lut"] / rates["dense"], 1.0), rel=1e-4)
     assert any(cpu_model() in n for n in prof.notes)
     assert any(datetime.now(UTC).strftime("%Y-%m-%d") in n for n in prof.notes)
     # the budget can use it: an fp32 dense figure on engine "total"

@@ -400,20 +400,14 @@ def thread_scaling(
     """``throughput`` at 1 thread and at every core (numba kernels), the outputs compared
     bitwise, and Amdahl's model from the two: parallel fraction p = (1 - t_n/t_1) / (1 - 1/n),
     speedup(k) = 1 / ((1 - p) + p / k), for k = 12 (AGX Orin's Cortex-A78AE cores)."""
-    import os
+    from eventad.runtime import threads as graph_threads
 
-    import numba
-
-    n_max = min(os.cpu_count() or 1, numba.config.NUMBA_NUM_THREADS)
+    n_max = graph_threads.max_threads()
     threads = sorted({1, n_max})
-    before = numba.get_num_threads()
     runs = {}
-    try:
-        for k in threads:
-            numba.set_num_threads(k)
+    for k in threads:
+        with graph_threads.use_threads(k):
             runs[str(k)] = throughput(net, events, window_us, micro_us, t_start, stream_us)
-    finally:
-        numba.set_num_threads(before)
     digests = {r["output_digest"] for r in runs.values()}
     model = {"threads_measured": threads}
     if n_max > 1:
@@ -440,8 +434,16 @@ def constant_rate_events(
 
 
 def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> dict:
-    """A 1 s window, then one 50 ms micro-batch: incremental vs from-scratch cost."""
+    """A 1 s window, then one 50 ms micro-batch: incremental vs from-scratch cost.
+
+    ``macs_ceiling``: recompute MACs over the inserted events' own stage-0 MACs (no exact update
+    does less); ``lazy_5ms_read_50ms`` / ``eager_5ms``: the same 50 ms as 5 ms micro-batches
+    read once at 50 ms, stages 1..4 computed at the read / at every micro-batch.
+    """
+    import copy
     import time
+
+    import numpy as np
 
     from eventad.runtime.incremental import IncrementalGNN, batch_macs
 
@@ -450,6 +452,20 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
     gnn = IncrementalGNN(net, window)
     gnn.set_frame(maps)
     _feed(gnn, events, t_start - window - 1, t_start, 50_000)
+    # the same 50 ms as 10 micro-batches of 5 ms, read once at 50 ms (a 50 ms head tick):
+    # lazy (stages 1..4 computed at the read) and eager (every stage at every micro-batch),
+    # each from a copy of the filled window (one copy at a time: 0.7 GB for tiny)
+    variants = {}
+    for name, lazy in (("lazy_5ms_read_50ms", True), ("eager_5ms", False)):
+        g2 = copy.deepcopy(gnn)
+        g2.lazy = lazy
+        rec2: list = []
+        t2 = _feed(g2, events, t_start, t_start + 50_000, 5_000, rec2)
+        t0 = time.perf_counter()
+        fl = g2.flush()
+        t2 += time.perf_counter() - t0
+        variants[name] = (sum(r[2] for r in rec2) + (fl.macs.total() if fl else 0), t2)
+        del g2
     rec: list = []
     t_inc = _feed(gnn, events, t_start, t_start + 50_000, 50_000, rec)
     m_inc = rec[0][2]
@@ -476,6 +492,18 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
         net.run(win, maps)
         t_batch = time.perf_counter() - t0
         out.update(batch_runtime_s=t_batch, wall_vs_batch_runtime=t_batch / t_inc)
+    # ceiling of "macs": the inserted events' own stage-0 rows (root, skip, every in-edge) are
+    # computed by any exact update, so recompute / incremental <= recompute / their MACs
+    st0 = net.stages[0]
+    per_row = sum(w.root.shape[0] * w.root.shape[1] for w in (st0.conv_a, st0.conv_b))
+    _, dst = gnn.graph.window_edges()
+    n_new = rec[0][1]
+    e_new = int(np.count_nonzero(dst >= win.size - n_new))
+    m_floor = n_new * (per_row + int(np.prod(st0.skip_weight.shape))) + e_new * per_row
+    out["stage0_new_events_macs"] = m_floor
+    out["macs_ceiling"] = m_rec / m_floor if m_floor else 0.0
+    for name, (m2, t2) in variants.items():
+        out[name] = {"incremental_macs": m2, "macs": m_rec / m2 if m2 else 0.0, "seconds": t2}
     return out
 
 

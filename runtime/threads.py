@@ -1,0 +1,88 @@
+"""How many threads the graph kernels use: one process-wide setting, read by every kernel.
+
+``graph_threads(n)`` sets it (None or 0: every core, ``os.cpu_count()`` capped by numba's
+``NUMBA_NUM_THREADS``) and returns the count in effect; ``use_threads(n)`` sets it for a
+``with`` block. The parallel kernels (runtime/kernels.py, numba ``prange`` over destination
+rows) call ``apply()`` first: ``numba.set_num_threads`` is per calling thread, so a worker
+thread that runs graph work gets the process-wide count too, not numba's default.
+
+Results do not depend on the count: every output row is written by one thread, which sums its
+edges in a fixed order (tests/test_threads.py checks bitwise equality for 1 and 2 threads).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numba
+
+_LOCK = threading.Lock()
+_THREADS: int | None = None  # None: not set yet (all cores at first use)
+
+
+def max_threads() -> int:
+    """Cores numba may use here: ``os.cpu_count()`` capped by ``NUMBA_NUM_THREADS``."""
+    return max(1, min(os.cpu_count() or 1, int(numba.config.NUMBA_NUM_THREADS)))
+
+
+def graph_threads(n: int | None = None) -> int:
+    """Set the graph kernels' thread count (None or 0: all cores); returns the count in effect.
+
+    Values above ``max_threads()`` are capped (numba cannot start more); negative values raise
+    ValueError. Also sets the threads of the int8 integer product (onnxruntime intra-op).
+    """
+    global _THREADS
+    if n is not None and int(n) < 0:
+        raise ValueError(f"threads {n!r}; expected a count >= 1, or 0/None for all cores")
+    count = max_threads() if not n else min(int(n), max_threads())
+    with _LOCK:
+        changed = count != _THREADS
+        _THREADS = count
+    if changed:
+        from eventad.runtime import int8  # lazy: int8 imports the kernels, which import this
+
+        int8.set_integer_matmul_threads(count)
+    numba.set_num_threads(count)
+    return count
+
+
+def get_graph_threads() -> int:
+    """The process-wide count (all cores until `graph_threads` is called)."""
+    return max_threads() if _THREADS is None else _THREADS
+
+
+def apply() -> int:
+    """Make numba's count in the calling thread the process-wide one; returns it.
+
+    Until `graph_threads` is first called, the calling thread's own numba count is left as it
+    is (numba's default: all cores; or what ``numba.set_num_threads`` set in this thread).
+    """
+    n = _THREADS
+    if n is None:
+        return numba.get_num_threads()
+    if numba.get_num_threads() != n:
+        numba.set_num_threads(n)
+    return n
+
+
+@contextmanager
+def use_threads(n: int | None) -> Iterator[int]:
+    """``with use_threads(2) as k:`` the graph kernels use k threads inside; after the block the
+    previous setting is back (unset included: then this thread's numba count is restored)."""
+    global _THREADS
+    old, old_numba = _THREADS, numba.get_num_threads()
+    try:
+        yield graph_threads(n)
+    finally:
+        if old is None:
+            from eventad.runtime import int8
+
+            with _LOCK:
+                _THREADS = None
+            int8.set_integer_matmul_threads(None)
+            numba.set_num_threads(old_numba)
+        else:
+            graph_threads(old)
