@@ -59,3 +59,25 @@ def test_frame_error_propagates(tiny_bundle, pipeline):
     b = load_bundle(tiny_bundle)
     with pytest.raises(OSError, match="frame 2"):
         run_clip(FailingFrames(bad=2), OnnxBackend(b, threads=1), b.config, pipeline=pipeline)
+
+
+def test_run_threads_flag(tiny_bundle, tmp_path, capsys):
+    """`eventad run --threads 1` and `--threads 2` write the same rows; a negative count exits 2."""
+    from eventad.cli import main
+    from eventad.runtime.threads import use_threads
+    from tests.test_run_inputs import _make_clip
+
+    clip = _make_clip(tmp_path)
+    rows = []
+    with use_threads(None):  # restore the process-wide count afterwards
+        for k in (1, 2):
+            out = tmp_path / f"t{k}.jsonl"
+            assert (
+                main(["run", str(tiny_bundle), str(clip), "--threads", str(k), "--out", str(out)])
+                == 0
+            )
+            rows.append(out.read_text())
+    assert rows[0] and rows[0] == rows[1]
+    capsys.readouterr()
+    assert main(["run", str(tiny_bundle), str(clip), "--threads", "-1", "--json"]) == 2
+    assert "--threads" in capsys.readouterr().out

@@ -8,6 +8,7 @@ import sys
 from eventad.commands.cadence import add_cadence_arguments, cadence
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
+from eventad.commands.threads_arg import add_threads_argument, apply_threads
 
 HELP = "run a bundle over a simulated clip or an events file; write per-object scores (JSONL)"
 
@@ -21,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fps", type=float, default=20.0, help="window rate without frames (default 20)"
     )
     p.add_argument("--out", help="scores JSONL path (default: none)")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = default)")
+    add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
         p,
@@ -96,7 +97,7 @@ def run(args: argparse.Namespace) -> dict:
         boxes=args.boxes,
         fps=args.fps,
     )
-    backend = OnnxBackend(bundle, threads=args.threads or None)
+    backend = OnnxBackend(bundle, threads=apply_threads(args))
 
     def progress(i: int, n: int) -> None:
         if not args.json:
