@@ -153,6 +153,7 @@ def measure_async_work(
     t_end: int | None = None,
     source: str = "events",
     frame_maps: Callable[[int], Sequence[np.ndarray]] | None = None,
+    lazy: bool = False,
 ) -> AsyncWorkMeasurement:
     """Replay sorted ``events`` (EVENT_DTYPE) through a fresh IncrementalGNN of ``net`` (the
     bundle's GraphNetwork) over the stream [t_start, t_end] (default: just before the first event
@@ -161,7 +162,11 @@ def measure_async_work(
     ``frame_maps(i)``: the 5 fusion maps of frame i, made current after the update at its time,
     as the loop does. Without them image features are zero; since only rows whose values change
     are recomputed downstream of pooling, the counts then differ slightly (about 0.3 % on the
-    demo clip) from a run with frames."""
+    demo clip) from a run with frames.
+
+    ``lazy``: the state computes stages 1..4 only when read (IncrementalGNN ``lazy``); they are
+    read at every frame and every head tick (the loop reads them there while a track is
+    visible), and a read's MACs count in the update at that boundary."""
     from eventad.runtime.incremental_gnn import IncrementalGNN
     from eventad.runtime.realtime import RealtimeOptions, stream_span, update_boundaries
 
@@ -180,7 +185,7 @@ def measure_async_work(
         )
     opts = RealtimeOptions(micro_batch_us=micro_batch_us, head_rate_ms=head_rate_ms)
     bounds = update_boundaries(t0, t1, opts, frames)
-    gnn = IncrementalGNN(net, window_us)
+    gnn = IncrementalGNN(net, window_us, lazy=lazy)
     cut = np.searchsorted(t, bounds, side="right")
     start = int(np.searchsorted(t, t0, side="right"))
     frame_index = {int(v): i for i, v in enumerate(frames.tolist())}
@@ -192,20 +197,19 @@ def measure_async_work(
         stats = gnn.update(events[prev:stop], int(b))
         prev = max(prev, stop)
         n_ev.append(stats.inserted)
-        n_mac.append(stats.macs.total())
         fr = b in frame_index
         if fr and frame_maps is not None:
             gnn.set_frame(frame_maps(frame_index[b]))
-        is_frame.append(fr)
-        is_tick.append(
-            bool(
-                head_us
-                and not fr
-                and b % head_us == 0
-                and first_frame is not None
-                and b > first_frame
-            )
+        tick = bool(
+            head_us and not fr and b % head_us == 0 and first_frame is not None and b > first_frame
         )
+        macs = stats.macs.total()
+        if lazy and (fr or tick):
+            read = gnn.flush()
+            macs += read.macs.total() if read is not None else 0
+        n_mac.append(macs)
+        is_frame.append(fr)
+        is_tick.append(tick)
     n_events = int(sum(n_ev))
     return AsyncWorkMeasurement(
         events=n_events,

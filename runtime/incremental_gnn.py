@@ -35,6 +35,15 @@ inputs did not change is never touched. Pooling recomputes only voxels whose mem
 a max-pooled voxel losing (or lowering) a member that does not attain its maximum in any
 channel is updated by ``max(old, new members)`` without visiting the other members.
 
+Lazy mode (``lazy=True``): ``update`` brings stage 0 and the stage-1 structure up to date and
+records the voxels touched and the level-1 edge destinations changed; stages 1..4 are computed
+at the next read (``stage(i >= 1)``, ``stage_hidden``, ``output``, ``flush``) for the union of
+what the pending updates changed, against the snapshot taken at the first of them. Recomputed
+rows are computed from scratch, so every read equals the eager runtime bit for bit.
+
+Bookkeeping (CSR construction, voxel-pair counts, max pooling, members by voxel) runs in the
+numba kernels of runtime/incremental_kernels.py.
+
 Image features (policy ``insertion``, DAGr's asynchronous mode): an event samples the fusion
 maps of the latest frame when it is inserted (its *stamp*); a pooled node uses the frame of its
 newest member (the maximum stamp of its members). When a frame arrives nothing is recomputed;
@@ -42,7 +51,7 @@ with one frame in the window this is exactly the batch runtime. Policy ``refresh
 every live event with the new frame (a from-scratch recompute per frame), which is exactly
 ``GraphNetwork.run`` with the latest maps at every instant. docs/async.md discusses both.
 
-Spline convolutions run through one kernel (`_csr_messages`): per output row, the root
+Spline convolutions run through one kernel (runtime/kernels.py): per output row, the root
 product and one C_in x C_out matrix-vector product per in-edge with W(dx, dy) from the LUT (mode
 "lut") or, in mode "kernel", from W(dx, dy) = sum_k B_k W_k computed once per offset and cached.
 
@@ -60,6 +69,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eventad.runtime import incremental_kernels as _ik
 from eventad.runtime.errors import InputError
 from eventad.runtime.gnn import GraphNetwork, GraphOutput, GraphState, SplineWeights
 from eventad.runtime.incremental_graph import IncrementalEventGraph
@@ -71,6 +81,7 @@ from eventad.runtime.pooling import (
     pooled_positions,
     scatter_mean_f32,
     voxel_counts,
+    voxel_size,
 )
 from eventad.runtime.sampling import normalised_positions, sample_nodes
 from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
@@ -138,8 +149,9 @@ class _Conv:
     """One folded spline conv: per-offset weight matrices W(dx, dy) and its MAC key prefix.
 
     Mode "lut": the bundle's table. Mode "kernel": W(dx, dy) = sum_k B_k(e(dx, dy)) W_k is
-    computed the first time an offset occurs and cached (at most ``cache_bytes``; the cache is
-    cleared when full), so a message costs C_in x C_out as with a LUT.
+    computed the first time an offset occurs and cached (at most ``cache_bytes``; when full,
+    the offsets the current request does not use are dropped), so a message costs C_in x C_out
+    as with a LUT.
     """
 
     def __init__(
@@ -165,6 +177,8 @@ class _Conv:
         else:  # the bundle's LUT with the root weight appended
             self.table = np.ascontiguousarray(np.concatenate([w.table, root]), np.float32)
             self.root_index = self.table.shape[0] - 1
+        # key of the root term in an extended CSR: the LUT row itself, or ROOT_KEY (kernel mode)
+        self.root_key = _ik.ROOT_KEY if self.kernel else self.root_index
 
     def nbytes(self) -> int:
         return int(self.cache.nbytes + self.slot.nbytes) if self.kernel else 0
@@ -177,16 +191,26 @@ class _Conv:
 
     def weights(self, dx: np.ndarray, dy: np.ndarray, macs: MacCounter):
         """(index [E], table [T, C_in, C_out]) with table[index[e]] = W(dx_e, dy_e)."""
-        key = lut_index(dx, dy, self.w.radius)
-        if not self.kernel:
+        return self.weights_of_keys(lut_index(dx, dy, self.w.radius), macs)
+
+    def weights_of_keys(self, key: np.ndarray, macs: MacCounter):
+        """(index [E], table) for LUT keys ``key`` [E] (``lut_index``; ``root_key``: the root
+        weight), building the kernel-mode offsets not cached yet."""
+        if not self.kernel:  # the keys are the LUT's rows
             return key, self.table
-        sl = self.slot[key]
-        missing = np.unique(key[sl < 0])
+        is_root = key < 0
+        off = key[~is_root]
+        sl = self.slot[off]
+        missing = np.unique(off[sl < 0])
         if missing.size:
             if self.n_cached + missing.size > self.max_entries:
+                # full: keep the cached offsets this request uses (compacted), drop the others
+                wanted = np.unique(off)
+                have = wanted[self.slot[wanted] >= 0]
+                self.cache[1 : 1 + have.size] = self.cache[self.slot[have]]
                 self.slot[:] = -1
-                self.n_cached = 1
-                missing = np.unique(key)
+                self.slot[have] = np.arange(1, 1 + have.size)
+                self.n_cached = 1 + have.size
             need = self.n_cached + missing.size
             if need > self.cache.shape[0]:
                 cap = self.cache.shape[0]
@@ -202,14 +226,15 @@ class _Conv:
                 edge_attributes(mdx, mdy, self.width, self.height, self.w.max_offset),
                 self.w.kernel_size,
             )
-            self.cache[self.n_cached : need] = np.einsum(
-                "ek,ekio->eio", weight, self.kernel64[index]
-            )
+            # W = sum_j B_j W_k(j) per offset, float64 in a fixed order (bit-equal to the einsum
+            # it replaces, and independent of which offsets are built together)
+            _ik.basis_weights(index, weight, self.kernel64, self.cache[self.n_cached : need])
             self.slot[missing] = np.arange(self.n_cached, need)
             self.n_cached = need
             macs.add(f"{self.key}.lutbuild", missing.size * 4 * self.c_in * self.c_out)
-            sl = self.slot[key]
-        return sl, self.cache
+        widx = np.zeros(key.size, np.int64)  # entry 0 of the cache is the root weight
+        widx[~is_root] = self.slot[off]
+        return widx, self.cache
 
     def apply(
         self,
@@ -225,26 +250,37 @@ class _Conv:
 
         ``src`` are rows of ``feats``; edges of output row i are [ptr[i], ptr[i+1]).
         """
-        n = rows.size
-        widx, table = self.weights(dx, dy, macs)
-        root_index = self.root_index if not self.kernel else 0
-        # each row's root term first (as an edge from itself with the root weight), then edges
-        ptr_ext = ptr + np.arange(n + 1)
-        src_ext = np.empty(src.size + n, np.int64)
-        w_ext = np.empty(src.size + n, np.int64)
-        is_root = np.zeros(src.size + n, bool)
-        is_root[ptr_ext[:-1]] = True
-        src_ext[is_root] = rows
-        src_ext[~is_root] = src
-        w_ext[is_root] = root_index
-        w_ext[~is_root] = widx
+        key = lut_index(dx, dy, self.w.radius)
+        src_ext, key_ext, ptr_ext = _ik.extend_csr(
+            np.asarray(rows, np.int64),
+            np.asarray(src, np.int64),
+            key,
+            np.asarray(ptr, np.int64),
+            self.root_key,
+        )
+        return self.apply_ext(feats, src_ext, key_ext, ptr_ext, int(src.size), macs)
+
+    def apply_ext(
+        self,
+        feats: np.ndarray,
+        src_ext: np.ndarray,
+        key_ext: np.ndarray,
+        ptr_ext: np.ndarray,
+        n_msg: int,
+        macs: MacCounter,
+    ) -> np.ndarray:
+        """S(feats) on the rows of an extended CSR (runtime/incremental_kernels.py: each row's
+        root term first, key ``root_key``, then its ``n_msg`` messages in all); float32
+        [R, C_out]."""
+        n = ptr_ext.size - 1
+        widx, table = self.weights_of_keys(key_ext, macs)
         macs.add(f"{self.key}.root", n * self.c_in * self.c_out)
-        macs.add(f"{self.key}.msg", src.size * self.c_in * self.c_out)
+        macs.add(f"{self.key}.msg", n_msg * self.c_in * self.c_out)
         out = np.empty((n, self.c_out), np.float32)
         out[:] = self.bias
         feats = np.ascontiguousarray(feats)
         t0 = time.perf_counter()
-        _csr_messages(feats, src_ext, w_ext, ptr_ext, table, out)
+        _csr_messages(feats, src_ext, widx, ptr_ext, table, out)
         self.seconds += time.perf_counter() - t0
         return out
 
@@ -286,13 +322,15 @@ class _PooledLevel:
         # snapshot taken when this level's structure is updated (read by the stage update)
         self.was_alive = np.zeros(m, bool)
         self.pos_before = np.zeros((m, 2), np.int64)
+        self.stamp_before = np.full(m, NO_FRAME, np.int64)
         self.stamp_changed = np.zeros(0, np.int64)
 
     def snapshot(self) -> np.ndarray:
-        """Remember alive/pos before a structure update; returns the stamps before it."""
+        """Remember alive/pos/stamps before a structure update; returns the stamps before it."""
         self.was_alive = self.alive.copy()
         self.pos_before = self.pos.copy()
-        return self.stamp.copy()
+        self.stamp_before = self.stamp.copy()
+        return self.stamp_before
 
     def set_keys(self, keys: np.ndarray) -> None:
         self.keys = keys
@@ -376,6 +414,7 @@ class IncrementalGNN:
         window_us: int,
         frame_policy: str = "insertion",
         capacity: int = 4096,
+        lazy: bool = False,
     ) -> None:
         if frame_policy not in FRAME_POLICIES:
             raise InputError(
@@ -393,6 +432,7 @@ class IncrementalGNN:
         self.window_us = int(window_us)
         self.frame_policy = frame_policy
         self.capacity = capacity
+        self.lazy = bool(lazy)
         p = net.params
         self.width, self.height = p.width, p.height
         self.convs = [
@@ -436,15 +476,25 @@ class IncrementalGNN:
                 lvl.img = np.zeros((m, self.img_channels[i + 1]), np.float32)
             self.levels.append(lvl)
         self.t_newest: int | None = None  # t of the window's newest event (t/T = 1.0)
+        # lazy mode: (voxels touched, level-1 edge destinations changed) since the last
+        # computation of stages 1..4; None when they are up to date
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        # level-0 edges per voxel pair (src voxel, dst voxel), stored per destination voxel and
+        # source offset (runtime/incremental_kernels.py pair_slots): [m1 x NB] int32
         m1 = self.levels[0].m if self.levels else 0
-        if m1 * m1 > 1 << 26:
-            raise InputError(
-                "pool_grids",
-                "pool-1 grid too fine for the dense voxel-pair edge counts",
-                expected="2 gx gy <= 8192",
-                got=m1,
-            )
-        self.edge_count1 = np.zeros(m1 * m1, np.int32)  # level-0 edges per voxel pair
+        self._pair_geom = (m1, 1, 1, 0, 0)
+        n_slots = 0
+        if self.levels:
+            grid = st0.pool_grid
+            nx, ny, _ = voxel_counts(grid).tolist()
+            size = voxel_size(grid)
+            r = int(net.params.radius_px)
+            # events at most r px apart: voxel columns at most ceil(r / voxel px) + 1 apart
+            ax = int(np.ceil(r / (float(size[0]) * self.width))) + 1
+            ay = int(np.ceil(r / (float(size[1]) * self.height))) + 1
+            self._pair_geom = (m1, nx, nx * ny, ax, ay)
+            n_slots = m1 * (2 * ax + 1) * (2 * ay + 1) * (m1 // (nx * ny))
+        self.edge_count1 = np.zeros(n_slots, np.int32)
 
     def set_frame(self, maps: Sequence[np.ndarray]) -> int:
         """Make the fusion maps [C_l, h_l, w_l] (5) of a new frame current; returns its index."""
@@ -481,7 +531,10 @@ class IncrementalGNN:
 
     # ------------------------------------------------------------------ update
     def update(self, events: np.ndarray, t_now: int | None = None) -> UpdateStats:
-        """Insert a micro-batch, expire old events, bring every stage up to date."""
+        """Insert a micro-batch, expire old events, bring every stage up to date.
+
+        Lazy mode: stage 0 and the stage-1 structure (members, pooled inputs, positions,
+        edges) are brought up to date; stages 1..4 wait for the next read (``flush``)."""
         before = self.macs.copy()
         g = self.graph
         delta = g.update(events, t_now)
@@ -493,17 +546,53 @@ class IncrementalGNN:
         changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, re_seq, rows)
         if self.levels:
             touched, edge_dst = self._pool1(e0, e1, n0, n1, changed0, old_z0, lost, re_seq, re_old)
-            for li, lvl in enumerate(self.levels):
-                name = self.net.stages[li + 1].name
-                oc, died, moved, new_alive = self._stage_pooled(
-                    li + 1, lvl, touched, edge_dst, rows, name
+            if self._pending is None:
+                self._pending = (touched, edge_dst)
+            else:
+                self._pending = (
+                    _union(self._pending[0], touched),
+                    _union(self._pending[1], edge_dst),
                 )
-                if li + 1 < len(self.levels):
-                    touched, edge_dst = self._pool_next(
-                        li + 1, lvl, self.levels[li + 1], oc, died, moved, new_alive
-                    )
+            if not self.lazy:
+                self._compute_levels(rows)
         self._drop_old_frames()
         return UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, rows, self.macs.minus(before))
+
+    @property
+    def pending(self) -> bool:
+        """Stages 1..4 are behind the events (lazy mode, updates since the last read)."""
+        return self._pending is not None
+
+    def flush(self) -> UpdateStats | None:
+        """Bring stages 1..4 up to date (lazy mode; a no-op when nothing is pending).
+
+        Exact: the pooled stages are recomputed for the union of what every pending update
+        touched, against the state of their last computation, which is what one update with all
+        those events would do. Returns the work done (``inserted`` = ``expired`` = 0), or None.
+        """
+        if self._pending is None:
+            return None
+        before = self.macs.copy()
+        rows: dict[str, int] = {}
+        self._compute_levels(rows)
+        return UpdateStats(0, 0, 0, rows, self.macs.minus(before))
+
+    def _compute_levels(self, rows: dict[str, int]) -> None:
+        """Stages 1..4 for the voxels touched (and level-1 edge sets changed) since the last
+        computation (``_pending``)."""
+        touched, edge_dst = self._pending
+        self._pending = None
+        lvl0 = self.levels[0]
+        lvl0.stamp_changed = touched[lvl0.stamp[touched] != lvl0.stamp_before[touched]]
+        for li, lvl in enumerate(self.levels):
+            name = self.net.stages[li + 1].name
+            oc, died, moved, new_alive = self._stage_pooled(
+                li + 1, lvl, touched, edge_dst, rows, name
+            )
+            if li + 1 < len(self.levels):
+                touched, edge_dst = self._pool_next(
+                    li + 1, lvl, self.levels[li + 1], oc, died, moved, new_alive
+                )
 
     def _insert_rows(self, n0: int, n1: int) -> None:
         if n1 == n0:
@@ -527,16 +616,11 @@ class IncrementalGNN:
         """S(feat) on stage-0 rows: self edge + live in-edges; float32 [R, C_out]."""
         g = self.graph
         cols = g.store.cols
-        b = g.store.base
-        srcs = np.concatenate([rows_seq[:, None], cols["nbr"][rows_seq - b]], axis=1)
-        valid = srcs >= g.lo
-        src = srcs[valid] - b
-        dst = np.broadcast_to(rows_seq[:, None], srcs.shape)[valid] - b
-        ptr = np.zeros(rows_seq.size + 1, np.int64)
-        np.cumsum(valid.sum(axis=1), out=ptr[1:])
-        dx = cols["x"][src] - cols["x"][dst]
-        dy = cols["y"][src] - cols["y"][dst]
-        return conv.apply(cols[feat], rows_seq - b, src, ptr, dx, dy, self.macs)
+        src, key, ptr, n_msg = _ik.stage0_csr(
+            rows_seq, cols["nbr"], cols["x"], cols["y"], g.lo, g.store.base, conv.w.radius,
+            conv.root_key,
+        )  # fmt: skip
+        return conv.apply_ext(cols[feat], src, key, ptr, int(n_msg), self.macs)
 
     def _stage0(
         self, e0: int, e1: int, n0: int, n1: int, researched: np.ndarray, rows: dict[str, int]
@@ -613,7 +697,9 @@ class IncrementalGNN:
         """Members, positions, pooled features and edges of stage 1 after the stage-0 update.
 
         ``re_seq`` / ``re_old``: events searched again after expiry and their lists before
-        (GraphDelta): their old level-0 edges are removed, their new ones added."""
+        (GraphDelta): their old level-0 edges are removed, their new ones added. The level's
+        snapshot (alive, positions, stamps as of its last stage computation) is taken only when
+        nothing is pending (lazy mode accumulates several updates before a computation)."""
         g = self.graph
         cols = g.store.cols
         b = g.store.base
@@ -622,11 +708,12 @@ class IncrementalGNN:
         st0 = self.net.stages[0]
         old_changed, old_z = old
         vox = cols["vox"]
+        nbr_all = cols["nbr"]
         mv0, mv1 = self._moved_newest(n0, n1)
         # --- edges: level-0 edges removed (touching expired events, or re-keyed because their
         # destination left the t/T = 1 voxel) and added (new events, re-keyed ones)
-        s_exp, d_exp = g.edges_of(e0, e1, valid_from=e0)
-        nbr_lost = cols["nbr"][lost - b]  # searched-again rows: new lists, all live
+        k_exp = _ik.pair_keys_range(nbr_all, vox, e0, e1, e0, b, m)
+        nbr_lost = nbr_all[lost - b]  # searched-again rows: new lists, all live
         hit = (nbr_lost >= e0) & (nbr_lost < e1)
         d_lost = np.broadcast_to(lost[:, None], nbr_lost.shape)[hit]
         s_lost = nbr_lost[hit]
@@ -637,40 +724,48 @@ class IncrementalGNN:
         if re_seq.size and mv1 > mv0:  # a re-searched moved row: its edges are handled above
             keep = ~np.isin(d_mv, re_seq)
             s_mv, d_mv = s_mv[keep], d_mv[keep]
-        rem_s = np.concatenate([s_exp, s_lost, s_re_old, s_mv])
-        rem_d = np.concatenate([d_exp, d_lost, d_re_old, d_mv])
-        key_rem = vox[rem_s - b] * m + vox[rem_d - b]
-        key_rem = key_rem[vox[rem_s - b] != vox[rem_d - b]]
+        key_rem = np.concatenate(
+            [
+                k_exp,
+                _ik.pair_keys(
+                    np.concatenate([s_lost, s_re_old, s_mv]),
+                    np.concatenate([d_lost, d_re_old, d_mv]),
+                    vox,
+                    b,
+                    m,
+                ),
+            ]
+        )
         mv_old = vox[mv0 - b : mv1 - b].copy()
         vox[mv0 - b : mv1 - b] -= lvl.nxy  # t voxel 1 -> 0, same (x, y) voxel
         mv_new = vox[mv0 - b : mv1 - b]
-        s_new, d_new = g.edges_of(n0, n1)
-        nbr_re = cols["nbr"][re_seq - b]
+        nbr_re = nbr_all[re_seq - b]
         hit = nbr_re >= g.lo
         s_re = nbr_re[hit]
         d_re = np.broadcast_to(re_seq[:, None], nbr_re.shape)[hit]
-        add_s = np.concatenate([s_new, s_re, s_mv])
-        add_d = np.concatenate([d_new, d_re, d_mv])
-        key_add = vox[add_s - b] * m + vox[add_d - b]
-        key_add = key_add[vox[add_s - b] != vox[add_d - b]]
+        key_add = np.concatenate(
+            [
+                _ik.pair_keys_range(nbr_all, vox, n0, n1, g.lo, b, m),
+                _ik.pair_keys(
+                    np.concatenate([s_re, s_mv]), np.concatenate([d_re, d_mv]), vox, b, m
+                ),
+            ]
+        )
         edge_dst = np.zeros(0, np.int64)
         if key_rem.size or key_add.size:
-            keys, inv = np.unique(np.concatenate([key_rem, key_add]), return_inverse=True)
-            w = np.concatenate([-np.ones(key_rem.size), np.ones(key_add.size)])
-            dk = np.rint(np.bincount(inv.ravel(), weights=w, minlength=keys.size)).astype(np.int32)
-            before = self.edge_count1[keys] > 0
-            self.edge_count1[keys] += dk
-            after = self.edge_count1[keys] > 0
-            flip = before != after
-            if flip.any():
-                gone = keys[before & ~after]
-                came = keys[~before & after]
+            geom = self._pair_geom
+            gone, came = _ik.update_pair_counts(
+                self.edge_count1, _ik.pair_slots(key_rem, *geom), _ik.pair_slots(key_add, *geom)
+            )
+            gone, came = _ik.slot_pairs(gone, *geom), _ik.slot_pairs(came, *geom)
+            if gone.size or came.size:
                 kept = lvl.keys[~np.isin(lvl.keys, gone, assume_unique=True)]
                 lvl.set_keys(np.union1d(kept, came))
-                edge_dst = np.unique(keys[flip] % m)
+                edge_dst = np.unique(np.concatenate([gone, came]) % m)
         # --- members
         exp_v = vox[e0 - b : e1 - b]
         new_v = vox[n0 - b : n1 - b]
+        alive_before = lvl.count > 0  # after the previous update (not the last computation)
         lvl.count += (
             np.bincount(new_v, minlength=m)
             - np.bincount(exp_v, minlength=m)
@@ -679,28 +774,27 @@ class IncrementalGNN:
         )
         ch_v = vox[changed0 - b]
         touched = _union(exp_v, new_v, ch_v, mv_old, mv_new)
-        old_stamp = lvl.snapshot()
+        if self._pending is None:
+            lvl.snapshot()
         if touched.size == 0:
-            lvl.stamp_changed = touched
             return touched, edge_dst
-        was_alive = lvl.was_alive
         alive_t = lvl.count[touched] > 0
         # --- pooled features of touched voxels
         reduce = st0.pool_reduce
         full = np.zeros(m, bool)
+        out_cur, img_cur, stamp_cur = cols["out"], cols["img"], cols["stamp"]
         if reduce == "max":
             # members that left or changed: do they attain the old max in some channel?
-            out_cur = cols["out"]
             if e1 > e0:
-                z_exp = np.concatenate(
-                    [out_cur[e0 - b : e1 - b], cols["img"][e0 - b : e1 - b]], axis=1
+                _ik.mark_attaining(
+                    out_cur, img_cur, np.arange(e0 - b, e1 - b, dtype=np.int64), exp_v, lvl.x, full
                 )
-                att = np.any(z_exp == lvl.x[exp_v], axis=1)
-                full[exp_v[att]] = True
             if old_changed.size:
                 oc_v = vox[old_changed - b]
-                att = np.any(old_z == lvl.x[oc_v], axis=1)
-                full[oc_v[att]] = True
+                _ik.mark_attaining(
+                    old_z, old_z[:, :0], np.arange(old_z.shape[0], dtype=np.int64), oc_v, lvl.x,
+                    full,
+                )  # fmt: skip
             full[mv_old] = True  # the t/T = 1 voxel they leave
         else:
             full[touched] = True
@@ -712,31 +806,29 @@ class IncrementalGNN:
                 np.arange(n0, n1, dtype=np.int64), changed0, np.arange(mv0, mv1, dtype=np.int64)
             )
             gv = vox[grow - b]
-            sel = np.isin(gv, incr)
+            flag = np.zeros(m, bool)
+            flag[incr] = True
+            sel = flag[gv]
             grow, gv = grow[sel], gv[sel]
-            lvl.x[incr[~was_alive[incr]]] = -np.inf
-            lvl.stamp[incr[~was_alive[incr]]] = NO_FRAME
+            fresh = incr[~alive_before[incr]]
+            lvl.x[fresh] = -np.inf
+            lvl.stamp[fresh] = NO_FRAME
             if grow.size:
                 order = np.argsort(gv, kind="stable")
-                grow, gv = grow[order], gv[order]
-                starts = _segments(gv)
-                heads = gv[starts]
-                zg = np.concatenate([cols["out"][grow - b], cols["img"][grow - b]], axis=1)
-                lvl.x[heads] = np.maximum(lvl.x[heads], np.maximum.reduceat(zg, starts, axis=0))
-                lvl.stamp[heads] = np.maximum(
-                    lvl.stamp[heads], np.maximum.reduceat(cols["stamp"][grow - b], starts)
+                _ik.segment_max(
+                    grow[order] - b, gv[order], out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, True
                 )
         fv = np.flatnonzero(full)
         if fv.size:
             members, mv, starts = self._members0(full)
-            z = np.concatenate([cols["out"][members], cols["img"][members]], axis=1)
             if reduce == "max":
-                red = np.maximum.reduceat(z, starts, axis=0)
+                _ik.segment_max(members, mv, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, False)
             else:  # float32 sequential mean in batch (seq) order, as the batch pooling
+                z = np.concatenate([out_cur[members], img_cur[members]], axis=1)
                 cnt = np.diff(np.append(starts, mv.size))
                 red = scatter_mean_f32(z, np.repeat(np.arange(starts.size), cnt), cnt)
-            lvl.x[mv[starts]] = red
-            lvl.stamp[mv[starts]] = np.maximum.reduceat(cols["stamp"][members], starts)
+                lvl.x[mv[starts]] = red
+                lvl.stamp[mv[starts]] = np.maximum.reduceat(stamp_cur[members], starts)
         alive_v = touched[alive_t]
         if alive_v.size:  # float32 mean of the members' (x/W, y/H), floored onto the pixel grid
             flag = np.zeros(m, bool)
@@ -751,7 +843,6 @@ class IncrementalGNN:
         dead_v = touched[~alive_t]
         lvl.x[dead_v] = 0.0
         lvl.stamp[dead_v] = NO_FRAME
-        lvl.stamp_changed = touched[lvl.stamp[touched] != old_stamp[touched]]
         return touched, edge_dst
 
     def _members0(self, flag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -759,11 +850,8 @@ class IncrementalGNN:
         then seq; their voxels; start of each voxel's run)."""
         g = self.graph
         b = g.store.base
-        members = np.flatnonzero(flag[g.col("vox")]) + (g.lo - b)
-        mv = g.store.cols["vox"][members]
-        order = np.argsort(mv, kind="stable")
-        members, mv = members[order], mv[order]
-        return members, mv, _segments(mv)
+        members, mv, starts = _ik.members_by_voxel(g.col("vox"), flag, flag.shape[0])
+        return members + (g.lo - b), mv, starts
 
     # ------------------------------------------------------------------ stages 1..4
     def _stage_pooled(
@@ -899,6 +987,8 @@ class IncrementalGNN:
     def stage(self, i: int) -> GraphState:
         """Stage ``i``'s nodes in batch order: pixel positions, output features, edges."""
         g = self.graph
+        if i > 0:
+            self.flush()
         if i == 0:
             src, dst = g.window_edges()  # dst-major, self edge first, then visit order
             pos = np.stack([g.col("x"), g.col("y")], axis=1)
@@ -913,6 +1003,7 @@ class IncrementalGNN:
         """h = relu(S_a(xin)) of stage ``i`` in batch order."""
         if i == 0:
             return self.graph.col("h").copy()
+        self.flush()
         lvl = self.levels[i - 1]
         return lvl.h[lvl.alive].copy()
 

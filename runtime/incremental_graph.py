@@ -71,8 +71,11 @@ class RowStore:
         self.cols[name] = np.full((self.capacity, *tail), fill, dtype=dtype)
         self._fill[name] = fill
 
-    def reserve(self, end_seq: int, keep_from: int) -> None:
-        """Make rows up to ``end_seq`` (exclusive) addressable; rows before ``keep_from`` may go."""
+    def reserve(self, end_seq: int, keep_from: int, written_until: int | None = None) -> None:
+        """Make rows up to ``end_seq`` (exclusive) addressable; rows before ``keep_from`` may go.
+
+        Only the rows before ``written_until`` (default: every row) hold data: a move copies
+        the rows [keep_from, written_until), not the unused tail of the buffer."""
         if end_seq - self.base <= self.capacity:
             return
         keep_from = max(keep_from, self.base)
@@ -81,10 +84,12 @@ class RowStore:
         while live > cap // 2:  # keep at least half free after the move
             cap *= 2
         shift = keep_from - self.base
-        n_old = max(0, self.capacity - shift)
+        stop = self.capacity if written_until is None else written_until - self.base
+        n_old = max(0, min(self.capacity, stop) - shift)
         for name, arr in self.cols.items():
             if cap != self.capacity:
-                new = np.full((cap, *arr.shape[1:]), self._fill[name], dtype=arr.dtype)
+                new = np.empty((cap, *arr.shape[1:]), dtype=arr.dtype)
+                new[n_old:] = self._fill[name]
             else:
                 new = arr
             new[:n_old] = arr[shift : shift + n_old]
@@ -218,7 +223,7 @@ class IncrementalEventGraph:
         events = events[keep]
         n = int(events.shape[0])
         start = self.hi
-        self.store.reserve(start + n, keep_from=lo_old)
+        self.store.reserve(start + n, keep_from=lo_old, written_until=start)
         if n == 0:
             return GraphDelta(
                 (lo_old, self.lo), (start, start), dropped, self.t_now, researched, old_nbr

@@ -352,3 +352,257 @@ def test_newest_events_leave_their_own_voxel_when_newer_ones_arrive(net):
 def test_window_must_fit_the_time_normalisation(net):
     with pytest.raises(InputError, match="window_us"):
         IncrementalGNN(net, net.time_window_us + 1)
+
+
+# ---------------------------------------------------------------- lazy pooled stages
+
+
+def _lockstep_lazy(net, ev: np.ndarray, rng, window: int, max_batch: int, read_prob: float):
+    """Eager and lazy states fed the same micro-batches (and frames); at random reads the lazy
+    one's every stage equals the eager one's bit for bit (same rows, same kernel, same edge
+    order), and the MACs of its updates plus its reads add up to its counter. Returns (eager
+    MACs, lazy MACs, reads)."""
+    eager = IncrementalGNN(net, window, capacity=64)
+    lazy = IncrementalGNN(net, window, capacity=64, lazy=True)
+    frames: dict[int, list[np.ndarray]] = {}
+    kept: list[np.ndarray] = []
+    kept_stamps: list[np.ndarray] = []
+    lazy_sum = 0
+    i = reads = 0
+    while i < ev.size:
+        if rng.random() < 0.1:
+            maps = _random_maps(net, rng)
+            frames[eager.set_frame(maps)] = maps
+            lazy.set_frame(maps)
+        batch = ev[i : i + int(rng.integers(0, max_batch + 1))]
+        eager.update(batch)
+        st_l = lazy.update(batch)
+        lazy_sum += st_l.macs.total()
+        # the update itself computes stage 0 only; the pooled stages wait for a read
+        assert set(st_l.macs.per_stage()) <= {net.stages[0].name}
+        i += batch.size
+        batch = batch[batch["t"] > eager.graph.t_now - window]
+        kept.append(batch)
+        kept_stamps.append(np.full(batch.size, eager.frame_index, np.int64))
+        if rng.random() < read_prob or i >= ev.size:
+            fl = lazy.flush()
+            lazy_sum += fl.macs.total() if fl is not None else 0
+            assert not lazy.pending
+            reads += 1
+            for s in range(len(net.stages)):
+                a, b = eager.stage(s), lazy.stage(s)
+                np.testing.assert_array_equal(a.pos, b.pos)
+                np.testing.assert_array_equal(a.src, b.src)
+                np.testing.assert_array_equal(a.dst, b.dst)
+                np.testing.assert_array_equal(a.feats, b.feats)
+                np.testing.assert_array_equal(eager.stage_hidden(s), lazy.stage_hidden(s))
+    assert lazy_sum == lazy.macs.total()
+    # and the lazy state is the batch pass on the window (within the float32 tolerance)
+    assert _assert_matches(lazy, net, np.concatenate(kept), np.concatenate(kept_stamps), frames)
+    return eager.macs.total(), lazy.macs.total(), reads
+
+
+@settings(
+    max_examples=12,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 1200),
+    duration=st.integers(5_000, 120_000),
+    window=st.integers(3_000, 60_000),
+    max_batch=st.sampled_from([1, 30, 400]),
+    read_prob=st.sampled_from([0.05, 0.3, 1.0]),
+)
+def test_lazy_pooled_stages_equal_eager_and_batch(
+    net, seed, n, duration, window, max_batch, read_prob
+):
+    rng = np.random.default_rng(seed)
+    if max_batch == 1:
+        n = min(n, 150)
+    ev = random_events(rng, n, 320, 240, duration_us=duration, clustered=bool(seed % 2))
+    _lockstep_lazy(net, ev, rng, window, max_batch, read_prob)
+
+
+def test_lazy_with_mean_pooling_kernel_mode_and_re_search(rng):
+    """Several updates between reads with expiry, re-searched lists, voxels that die and come
+    back, mean pooling and kernel-mode stage 0."""
+    net = _random_net(["kernel", "lut", "kernel", "lut", "kernel"], ["mean", "max", "mean", "max"])
+    ev = _dense_patch(rng, 1500, 40_000)
+    _lockstep_lazy(net, ev, rng, 8_000, 30, 0.2)
+
+
+def test_lazy_reads_every_few_micro_batches_cost_less(net):
+    """On a driving-like clip, 5 ms micro-batches read every 4th: the pooled stages run once per
+    read, on the union of what changed, instead of at every micro-batch."""
+    from eventad.sim.writer import ClipOptions, simulate_clip
+
+    clip = simulate_clip(ClipOptions(scenario="rush-out", seed=1, n_frames=30))
+    ev = clip.events[(clip.events["t"] > 1_300_000) & (clip.events["t"] <= 1_360_000)]
+    eager = IncrementalGNN(net, 50_000)
+    lazy = IncrementalGNN(net, 50_000, lazy=True)
+    maps = _random_maps(net, np.random.default_rng(0))
+    eager.set_frame(maps)
+    lazy.set_frame(maps)
+    t = ev["t"]
+    full_passes = 0  # a read recomputes each pooled row at most once: <= a from-scratch pass
+    for k, b in enumerate(range(1_305_000, 1_360_001, 5_000)):
+        sel = ev[(t > b - 5_000) & (t <= b)]
+        eager.update(sel, b)
+        lazy.update(sel, b)
+        if k % 4 == 3:
+            np.testing.assert_array_equal(lazy.stage(4).feats, eager.stage(4).feats)
+            full = batch_macs(net, net.structure(lazy.graph.window_events())).per_stage()
+            full_passes += sum(v for s, v in full.items() if s != net.stages[0].name)
+    assert not lazy.pending  # the last update was read
+    stage0 = net.stages[0].name
+    e_st, l_st = eager.macs.per_stage(), lazy.macs.per_stage()
+    assert e_st[stage0] == l_st[stage0]  # stage 0 is computed at every update in both
+    pooled_e = eager.macs.total() - e_st[stage0]
+    pooled_l = lazy.macs.total() - l_st[stage0]
+    # 3 computations on the union of 4 updates' changes instead of 12 (0.40x here)
+    assert 0 < pooled_l < pooled_e
+    pooled_no_build = sum(  # batch_macs has no offset-cache builds
+        v for key, v in lazy.macs.counts.items() if not key.startswith(stage0 + ".")
+        and not key.endswith("lutbuild")
+    )  # fmt: skip
+    assert pooled_no_build <= full_passes
+
+
+# ---------------------------------------------------------------- bookkeeping kernels
+
+
+def test_pair_count_kernel_equals_the_numpy_count(rng):
+    from eventad.runtime.incremental_kernels import update_pair_counts
+
+    for _ in range(20):
+        m2 = int(rng.integers(1, 50))
+        count = rng.integers(0, 3, m2).astype(np.int32)
+        # removals only of existing edges (each removed edge was counted)
+        pool = np.repeat(np.arange(m2), count)
+        key_rem = rng.permutation(pool)[: int(rng.integers(0, pool.size + 1))]
+        key_add = rng.integers(0, m2, int(rng.integers(0, 40)))
+        before = count.copy()
+        expect = before.copy()
+        np.subtract.at(expect, key_rem, 1)
+        np.add.at(expect, key_add, 1)
+        gone, came = update_pair_counts(count, key_rem.astype(np.int64), key_add.astype(np.int64))
+        np.testing.assert_array_equal(count, expect)
+        np.testing.assert_array_equal(np.sort(gone), np.flatnonzero((before > 0) & (expect == 0)))
+        np.testing.assert_array_equal(np.sort(came), np.flatnonzero((before == 0) & (expect > 0)))
+
+
+def test_members_and_segment_max_kernels_equal_numpy(rng):
+    from eventad.runtime.incremental_kernels import members_by_voxel, segment_max
+
+    m = 30
+    vox = rng.integers(0, m, 400)
+    flag = rng.random(m) < 0.5
+    members, mv, starts = members_by_voxel(vox, flag, m)
+    sel = np.flatnonzero(flag[vox])
+    order = np.argsort(vox[sel], kind="stable")
+    np.testing.assert_array_equal(members, sel[order])
+    np.testing.assert_array_equal(mv, vox[sel][order])
+    np.testing.assert_array_equal(starts, np.flatnonzero(np.diff(mv, prepend=-1) != 0))
+    za = rng.standard_normal((400, 3)).astype(np.float32)
+    zb = rng.standard_normal((400, 2)).astype(np.float32)
+    stamp = rng.integers(-1, 5, 400)
+    x = rng.standard_normal((m, 5)).astype(np.float32)
+    xs = rng.integers(-1, 5, m)
+    x0, xs0 = x.copy(), xs.copy()
+    red = np.maximum.reduceat(np.concatenate([za, zb], axis=1)[members], starts, axis=0)
+    heads = mv[starts]
+    segment_max(members, mv, za, zb, stamp, x, xs, False)
+    np.testing.assert_array_equal(x[heads], red)
+    np.testing.assert_array_equal(xs[heads], np.maximum.reduceat(stamp[members], starts))
+    untouched = np.setdiff1d(np.arange(m), heads)
+    np.testing.assert_array_equal(x[untouched], x0[untouched])
+    x, xs = x0.copy(), xs0.copy()
+    segment_max(members, mv, za, zb, stamp, x, xs, True)
+    np.testing.assert_array_equal(x[heads], np.maximum(x0[heads], red))
+
+
+def test_pair_slots_round_trip_and_refuse_far_pairs(rng):
+    from eventad.runtime.incremental_kernels import pair_slots, slot_pairs
+
+    nx, ny, nt1, ax, ay = 7, 5, 2, 2, 1
+    nxy = nx * ny
+    m = nxy * nt1
+    vd = rng.integers(0, m, 300)
+    vx, vy = vd % nxy % nx, vd % nxy // nx
+    sx = np.clip(vx + rng.integers(-ax, ax + 1, vd.size), 0, nx - 1)
+    sy = np.clip(vy + rng.integers(-ay, ay + 1, vd.size), 0, ny - 1)
+    vs = sx + nx * sy + nxy * rng.integers(0, nt1, vd.size)
+    keys = vs * m + vd
+    slots = pair_slots(keys, m, nx, nxy, ax, ay)
+    assert slots.min() >= 0 and slots.max() < m * (2 * ax + 1) * (2 * ay + 1) * nt1
+    assert np.unique(slots).size == np.unique(keys).size  # one slot per pair
+    np.testing.assert_array_equal(slot_pairs(slots, m, nx, nxy, ax, ay), keys)
+    far = np.array([(0 + nx * 0) * m + (ax + 1)], np.int64)  # source 3 columns from destination
+    with pytest.raises(ValueError, match="edge radius"):
+        pair_slots(far, m, nx, nxy, ax, ay)
+
+
+def test_lazy_work_measurement_reads_at_frames_and_head_ticks(net):
+    """measure_async_work(lazy=True): the pooled stages run at frames and head ticks only; the
+    per-update MACs (a read counted at its boundary) add up to the layers' total, stage 0 is
+    the eager count, and with reads rarer than micro-batches the pooled work is smaller."""
+    from eventad.runtime.async_work import measure_async_work
+    from eventad.sim.writer import ClipOptions, simulate_clip
+
+    clip = simulate_clip(ClipOptions(scenario="rush-out", seed=1, n_frames=30))
+    ev = clip.events[(clip.events["t"] > 1_300_000) & (clip.events["t"] <= 1_360_000)]
+    kw = dict(
+        micro_batch_us=5_000, head_rate_ms=20.0, frame_times_us=[1_350_000], t_start=1_300_000
+    )
+    eager = measure_async_work(ev, net, 50_000, **kw)
+    lazy = measure_async_work(ev, net, 50_000, lazy=True, **kw)
+    assert sum(lazy.update_macs) == lazy.macs
+    assert lazy.update_is_frame == eager.update_is_frame
+    assert lazy.layers[0].macs == eager.layers[0].macs
+    reads = sum(lazy.update_is_frame) + sum(lazy.update_is_head_tick)
+    assert 0 < reads < lazy.updates
+    pooled = [sum(m.layers[i].macs for i in range(1, 5)) for m in (eager, lazy)]
+    assert 0 < pooled[1] < pooled[0]
+
+
+def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng):
+    """A small offset cache overflows on every request: each returned W(dx, dy) equals the one
+    of an unbounded cache (the same basis product), entry 0 is the root weight, and only
+    offsets missing from the cache are built (lutbuild MACs)."""
+    from eventad.runtime.incremental_gnn import MacCounter, _Conv
+
+    w = net.stages[1].conv_a
+    assert w.mode == "kernel"
+    ci, co = w.root.shape
+    p = net.params
+    small = _Conv(w, "t", p.width, p.height, cache_bytes=40 * 4 * ci * co)  # 40 entries
+    big = _Conv(w, "t", p.width, p.height)
+    side = 2 * w.radius + 1
+    macs = MacCounter()
+    for _ in range(6):
+        key = rng.integers(0, side * side, 30)  # <= 30 distinct offsets per request
+        key[rng.random(30) < 0.2] = -1  # root terms
+        built0 = macs.counts.get("t.lutbuild", 0)
+        cached = np.unique(key[key >= 0][small.slot[key[key >= 0]] >= 0])
+        idx_s, tab_s = small.weights_of_keys(key, macs)
+        idx_b, tab_b = big.weights_of_keys(key, MacCounter())
+        np.testing.assert_array_equal(tab_s[idx_s], tab_b[idx_b])
+        np.testing.assert_array_equal(
+            tab_s[idx_s[key < 0]], np.broadcast_to(w.root, (int((key < 0).sum()), ci, co))
+        )
+        n_new = np.unique(key[key >= 0]).size - cached.size
+        assert macs.counts.get("t.lutbuild", 0) - built0 == n_new * 4 * ci * co
+        assert small.n_cached <= small.max_entries
+
+
+def test_basis_weight_kernel_is_the_einsum_bit_for_bit(rng):
+    from eventad.runtime.incremental_kernels import basis_weights
+    from eventad.runtime.spline import spline_basis
+
+    k64 = rng.standard_normal((25, 9, 7))
+    idx, w = spline_basis(rng.random((50, 2)), 5)
+    out = np.empty((50, 9, 7), np.float32)
+    basis_weights(idx, w, k64, out)
+    np.testing.assert_array_equal(out, np.einsum("ek,ekio->eio", w, k64[idx]).astype(np.float32))

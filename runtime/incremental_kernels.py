@@ -1,0 +1,355 @@
+"""Numba kernels of the asynchronous runtime's bookkeeping (runtime/incremental_gnn.py).
+
+They replace numpy sequences that built temporaries of the size of a micro-batch's edge list
+(concatenate, boolean masks, unique, reduceat) with single passes. Each one computes exactly
+what the numpy sequence it replaces computed (same values, same order where order matters);
+tests/test_incremental_gnn.py checks them against those sequences.
+
+* ``stage0_csr``: the CSR of stage-0 rows with each row's root term first (the conv kernel's
+  extended form), then its self edge, then its live in-edges in visit order, with each edge's
+  LUT key ``(clip(dx) + r) (2r + 1) + clip(dy) + r`` (runtime/spline.py ``lut_index``) and the
+  root's key given by the caller (the LUT's root row, or ROOT_KEY = -1 in kernel mode);
+* ``extend_csr``: the same extended form (root first) of a given CSR edge list;
+* ``pair_keys_range`` / ``pair_keys``: stage-1 voxel-pair keys ``vox[src] m + vox[dst]`` of
+  level-0 edges whose ends lie in different voxels;
+* ``pair_slots`` / ``slot_pairs``: a voxel pair's slot in the count table [m, NB] indexed by
+  destination voxel and the source's offset from it (an edge joins pixels at most the search
+  radius apart, so NB is small: 50 for tiny, the table fits in L2 where an m x m one did not);
+* ``update_pair_counts``: add -1 / +1 per slot to the pair counts and report the slots whose
+  count left or reached zero (net over the whole update);
+* ``mark_attaining``: flag the voxels where a leaving (or lowered) member attains the pooled
+  maximum in some channel (those need a full recompute);
+* ``segment_max``: per run of equal voxel ids, the channel-wise maximum of the members'
+  (out, img) rows and stamps (``np.maximum.reduceat``), optionally against the current value;
+* ``members_by_voxel``: live events of flagged voxels sorted by (voxel, seq), a stable
+  counting sort (``argsort(kind="stable")``);
+* ``basis_weights``: kernel-mode W(dx, dy) = sum_j B_j W_k(j) per offset (the einsum over a
+  gathered [E, 4, C_in, C_out] float64 array it replaces, bit for bit).
+
+Sizes: N rows, E edges, K = max_neighbors - 1, m voxels of the pool-1 level. All O(N K + m).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+ROOT_KEY = -1  # key of a row's root term in the extended CSR
+
+
+@numba.njit(cache=True, nogil=True)
+def _lut_key(dx: int, dy: int, r: int) -> int:  # pragma: no cover - compiled
+    cx = min(max(dx, -r), r) + r
+    cy = min(max(dy, -r), r) + r
+    return cx * (2 * r + 1) + cy
+
+
+@numba.njit(cache=True, nogil=True)
+def stage0_csr(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: no cover - compiled
+    """Extended CSR of stage-0 rows ``rows_seq`` (seqs, int64 [R]).
+
+    Returns (src [R + E] store rows, key [R + E] LUT key or ``root_key``, ptr [R + 1], E): per row
+    the root term (src = the row itself), the self edge (key of offset (0, 0)), then every
+    ``nbr`` entry >= ``lo`` (live) in visit order; E counts the edges (self edges included).
+    """
+    n = rows_seq.shape[0]
+    k = nbr.shape[1]
+    ptr = np.empty(n + 1, np.int64)
+    ptr[0] = 0
+    total = 0
+    for i in range(n):
+        row = rows_seq[i] - base
+        c = 2
+        for j in range(k):
+            if nbr[row, j] >= lo:
+                c += 1
+        total += c
+        ptr[i + 1] = total
+    src = np.empty(total, np.int64)
+    key = np.empty(total, np.int64)
+    self_key = _lut_key(0, 0, r)
+    for i in range(n):
+        row = rows_seq[i] - base
+        p = ptr[i]
+        src[p] = row
+        key[p] = root_key
+        src[p + 1] = row
+        key[p + 1] = self_key
+        p += 2
+        xd = x[row]
+        yd = y[row]
+        for j in range(k):
+            s = nbr[row, j]
+            if s >= lo:
+                sr = s - base
+                src[p] = sr
+                key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
+                p += 1
+    return src, key, ptr, total - n
+
+
+@numba.njit(cache=True, nogil=True)
+def extend_csr(rows, src, key, ptr, root_key):  # pragma: no cover - compiled
+    """Root term first (key ``root_key``): (src_ext [R + E], key_ext [R + E], ptr_ext [R + 1])
+    of a CSR edge list (``src``/``key`` [E], ``ptr`` [R + 1]) for output rows ``rows``."""
+    n = rows.shape[0]
+    e = src.shape[0]
+    src_ext = np.empty(n + e, np.int64)
+    key_ext = np.empty(n + e, np.int64)
+    ptr_ext = np.empty(n + 1, np.int64)
+    p = 0
+    for i in range(n):
+        ptr_ext[i] = p
+        src_ext[p] = rows[i]
+        key_ext[p] = root_key
+        p += 1
+        for j in range(ptr[i], ptr[i + 1]):
+            src_ext[p] = src[j]
+            key_ext[p] = key[j]
+            p += 1
+    ptr_ext[n] = p
+    return src_ext, key_ext, ptr_ext
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_keys_range(nbr, vox, start, stop, valid_from, base, m):  # pragma: no cover - compiled
+    """Keys vox[s] m + vox[d] of the in-edges s -> d (s = nbr[d] >= valid_from) of events
+    d in [start, stop) (seqs) whose two ends lie in different voxels; int64 [<= (stop-start) K]."""
+    k = nbr.shape[1]
+    out = np.empty((stop - start) * k, np.int64)
+    c = 0
+    for d in range(start, stop):
+        dr = d - base
+        vd = vox[dr]
+        for j in range(k):
+            s = nbr[dr, j]
+            if s >= valid_from:
+                vs = vox[s - base]
+                if vs != vd:
+                    out[c] = vs * m + vd
+                    c += 1
+    return out[:c]
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_keys(src_seq, dst_seq, vox, base, m):  # pragma: no cover - compiled
+    """Keys vox[s] m + vox[d] of edges (s, d) (seqs) with vox[s] != vox[d]."""
+    out = np.empty(src_seq.shape[0], np.int64)
+    c = 0
+    for i in range(src_seq.shape[0]):
+        vs = vox[src_seq[i] - base]
+        vd = vox[dst_seq[i] - base]
+        if vs != vd:
+            out[c] = vs * m + vd
+            c += 1
+    return out[:c]
+
+
+_MARK = -(1 << 30)  # a count that reached zero while removing (restored before returning)
+
+
+@numba.njit(cache=True, nogil=True)
+def update_pair_counts(count, key_rem, key_add):  # pragma: no cover - compiled
+    """count[k] -= 1 per ``key_rem``, then += 1 per ``key_add`` (int32 pair counts, k = slot).
+
+    Returns (gone, came): slots with count > 0 before and 0 after, and 0 before and > 0 after
+    (each once, in first-seen order). Removals never take a count below zero (each removed edge
+    was counted), so a count reaches zero at most once while removing and leaves it at most
+    once while adding; a key that does both keeps an edge.
+    """
+    hit0 = np.empty(key_rem.shape[0], np.int64)
+    n0 = 0
+    for i in range(key_rem.shape[0]):
+        k = key_rem[i]
+        count[k] -= 1
+        if count[k] == 0:
+            count[k] = _MARK
+            hit0[n0] = k
+            n0 += 1
+    came = np.empty(key_add.shape[0], np.int64)
+    n1 = 0
+    for i in range(key_add.shape[0]):
+        k = key_add[i]
+        v = count[k]
+        if v == _MARK:  # removed to zero, comes back: no change of the edge set
+            count[k] = 1
+        elif v == 0:
+            count[k] = 1
+            came[n1] = k
+            n1 += 1
+        else:
+            count[k] = v + 1
+    gone = np.empty(n0, np.int64)
+    n2 = 0
+    for i in range(n0):
+        k = hit0[i]
+        if count[k] == _MARK:
+            count[k] = 0
+            gone[n2] = k
+            n2 += 1
+    return gone[:n2], came[:n1]
+
+
+@numba.njit(cache=True, nogil=True)
+def mark_attaining(z_a, z_b, rows, vox_of, x, full):  # pragma: no cover - compiled
+    """full[v] = True where member row i (``rows[i]`` of ``z_a`` [., Ca] and ``z_b`` [., Cb],
+    voxel ``vox_of[i]``) equals the pooled x[v] = max over members in some channel:
+    ``np.any(concat(z_a, z_b)[rows] == x[vox_of], axis=1)``."""
+    ca = z_a.shape[1]
+    cb = z_b.shape[1]
+    for i in range(rows.shape[0]):
+        v = vox_of[i]
+        if full[v]:
+            continue
+        r = rows[i]
+        hit = False
+        for c in range(ca):
+            if z_a[r, c] == x[v, c]:
+                hit = True
+                break
+        if not hit:
+            for c in range(cb):
+                if z_b[r, c] == x[v, ca + c]:
+                    hit = True
+                    break
+        if hit:
+            full[v] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def segment_max(members, mv, z_a, z_b, stamp, x, x_stamp, against_current):  # pragma: no cover
+    """Per run of equal ``mv`` (members sorted by voxel): x[v] = channel-wise max of
+    concat(z_a, z_b)[members of v] and x_stamp[v] = max stamp; with ``against_current`` the
+    maximum also includes the current x[v] / x_stamp[v]. NaN propagates as in np.maximum."""
+    ca = z_a.shape[1]
+    cb = z_b.shape[1]
+    n = members.shape[0]
+    i = 0
+    while i < n:
+        v = mv[i]
+        j = i
+        r = members[i]
+        if not against_current:
+            for c in range(ca):
+                x[v, c] = z_a[r, c]
+            for c in range(cb):
+                x[v, ca + c] = z_b[r, c]
+            x_stamp[v] = stamp[r]
+            j = i + 1
+        while j < n and mv[j] == v:
+            r = members[j]
+            for c in range(ca):
+                a = z_a[r, c]
+                cur = x[v, c]
+                if a > cur or a != a:
+                    x[v, c] = a
+            for c in range(cb):
+                a = z_b[r, c]
+                cur = x[v, ca + c]
+                if a > cur or a != a:
+                    x[v, ca + c] = a
+            if stamp[r] > x_stamp[v]:
+                x_stamp[v] = stamp[r]
+            j += 1
+        i = j
+
+
+@numba.njit(cache=True, nogil=True)
+def members_by_voxel(vox_live, flag, m):  # pragma: no cover - compiled
+    """(live offsets sorted by (voxel, offset), their voxels, start of each voxel's run) of the
+    entries of ``vox_live`` [N] whose voxel is flagged (``flag`` [m]); a counting sort."""
+    cnt = np.zeros(m + 1, np.int64)
+    total = 0
+    for i in range(vox_live.shape[0]):
+        v = vox_live[i]
+        if flag[v]:
+            cnt[v + 1] += 1
+            total += 1
+    n_runs = 0
+    for v in range(m):
+        if cnt[v + 1] > 0:
+            n_runs += 1
+        cnt[v + 1] += cnt[v]
+    starts = np.empty(n_runs, np.int64)
+    c = 0
+    for v in range(m):
+        if cnt[v + 1] > cnt[v]:
+            starts[c] = cnt[v]
+            c += 1
+    members = np.empty(total, np.int64)
+    mv = np.empty(total, np.int64)
+    for i in range(vox_live.shape[0]):
+        v = vox_live[i]
+        if flag[v]:
+            p = cnt[v]
+            members[p] = i
+            mv[p] = v
+            cnt[v] = p + 1
+    return members, mv, starts
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_slots(keys, m, nx, nxy, ax, ay):  # pragma: no cover - compiled
+    """Slots of voxel-pair keys vs m + vd in the neighbour-offset count table [m, NB]:
+    slot = vd NB + ((dvx + ax) (2 ay + 1) + dvy + ay) nt1 + vt_s, NB = (2ax+1)(2ay+1) nt1,
+    with (dvx, dvy) = voxel-column offset of the source from the destination and vt_s the
+    source's t voxel (voxel id v = vx + nx vy + nxy vt, nt1 = m / nxy t voxels).
+
+    A level-0 edge joins events at most ``radius_px`` apart, so |dvx| <= ax, |dvy| <= ay
+    (``pair_offsets``); a key outside that range raises ValueError."""
+    nt1 = m // nxy
+    wy = 2 * ay + 1
+    nb = (2 * ax + 1) * wy * nt1
+    out = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        vs = keys[i] // m
+        vd = keys[i] - vs * m
+        ts = vs // nxy
+        rs = vs - ts * nxy
+        rd = vd % nxy
+        dvx = rs % nx - rd % nx
+        dvy = rs // nx - rd // nx
+        if dvx < -ax or dvx > ax or dvy < -ay or dvy > ay:
+            raise ValueError("voxel pair farther apart than the edge radius allows")
+        out[i] = vd * nb + ((dvx + ax) * wy + dvy + ay) * nt1 + ts
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def slot_pairs(slots, m, nx, nxy, ax, ay):  # pragma: no cover - compiled
+    """Inverse of ``pair_slots``: the keys vs m + vd of table slots."""
+    nt1 = m // nxy
+    wy = 2 * ay + 1
+    nb = (2 * ax + 1) * wy * nt1
+    out = np.empty(slots.shape[0], np.int64)
+    for i in range(slots.shape[0]):
+        vd = slots[i] // nb
+        code = slots[i] - vd * nb
+        ts = code % nt1
+        c2 = code // nt1
+        dvy = c2 % wy - ay
+        dvx = c2 // wy - ax
+        rd = vd % nxy
+        vs = (rd % nx + dvx) + nx * (rd // nx + dvy) + nxy * ts
+        out[i] = vs * m + vd
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def basis_weights(index, weight, kernel64, out):  # pragma: no cover - compiled
+    """out[e] = float32(sum_j weight[e, j] kernel64[index[e, j]]), j = 0..3 in order, float64
+    (``np.einsum("ek,ekio->eio", weight, kernel64[index])`` without its [E, 4, C_in, C_out]
+    gather); each offset's matrix is computed on its own, whatever else is built with it."""
+    ci = kernel64.shape[1]
+    co = kernel64.shape[2]
+    acc = np.empty(co, np.float64)
+    for e in range(index.shape[0]):
+        for i in range(ci):
+            acc[:] = 0.0
+            for j in range(index.shape[1]):
+                wj = weight[e, j]
+                kj = index[e, j]
+                for o in range(co):
+                    acc[o] += wj * kernel64[kj, i, o]
+            for o in range(co):
+                out[e, i, o] = acc[o]
