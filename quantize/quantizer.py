@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import copy
 import dataclasses
 import math
@@ -44,6 +45,7 @@ from eventad.quantize.options import QuantOptions
 from eventad.quantize.report import _default, cpu_features, write_report
 from eventad.quantize.trt_check import all_profiles, check_onnx, trtexec_commands
 from eventad.runtime.bundle import MANIFEST, Bundle, load_bundle, new_bundle
+from eventad.runtime.engine import EngineOptions, open_engine
 from eventad.runtime.errors import InputError
 from eventad.runtime.progress import Progress
 
@@ -89,20 +91,35 @@ def _eval_paths(data: DataSource, split: str) -> list[Path] | None:
     return list(data.splits[split])
 
 
+_ENGINE: contextvars.ContextVar[Any] = contextvars.ContextVar("quantize_engine", default=None)
+
+
 def _evaluate(
     bundle_dir: Path,
     data: DataSource,
     split: str,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> dict[str, Any]:
+    """`evaluate_bundle` on ``split`` with the run's engine (`_ENGINE`: the open engine of the
+    `quantize_bundle` call; unset = serial). Every clip must be scored: candidates are compared
+    on the same clips, so a failed clip is an InputError naming it (not a partial metric)."""
     from eventad.runtime.evaluate import evaluate_bundle
 
     try:
-        return evaluate_bundle(bundle_dir, data.path, split, progress=progress)
+        ev = evaluate_bundle(bundle_dir, data.path, split, progress=progress, engine=_ENGINE.get())
     except InputError as exc:
         raise InputError(
             data.path, f"split {split!r} cannot be evaluated ({exc})", field="--eval-split"
         ) from None
+    if ev["clips_failed"]:
+        first = ev["clips_failed"][0]
+        raise InputError(
+            data.path,
+            f"split {split!r}: {len(ev['clips_failed'])} clip(s) failed, first {first['clip']} "
+            f"({first['error']}); the fallback loop compares bundles on every clip",
+            field="--eval-split",
+        )
+    return ev
 
 
 def _step_text(st: FallbackStep | None) -> str:
@@ -190,14 +207,48 @@ def quantize_bundle(
     log: Callable[[str], None] | None = None,
     progress: Progress | None = None,
     eval_cache: str | Path | None = None,
+    engine: EngineOptions | None = None,
 ) -> dict[str, Any]:
     """Quantize ``bundle_path`` with calibration data ``calib`` into ``out``; returns the report.
 
     ``progress``: bars and log lines on stderr (default on; `Progress.off()` for none);
     ``log``: log lines (default ``progress.write``). The report's ``elapsed_s`` holds the
     wall seconds of every stage. ``eval_cache``: a folder caching the fp32 evaluation across
-    runs (`eventad.quantize.eval_cache`).
+    runs (`eventad.quantize.eval_cache`). ``engine``: where every end-to-end evaluation runs
+    (`eventad.runtime.engine`; default serial): one pool for the whole run, reused by every
+    fallback check. Calibration recording stays in this process (docs/scale.md).
     """
+    with open_engine(engine) as eng:
+        token = _ENGINE.set(eng)
+        try:
+            report = _quantize_bundle(
+                bundle_path,
+                calib,
+                out,
+                opts,
+                force=force,
+                log=log,
+                progress=progress,
+                eval_cache=eval_cache,
+            )
+        finally:
+            _ENGINE.reset(token)
+    report["engine"] = {"engine": eng.name, "workers": eng.workers, "startup_s": eng.startup_s}
+    return report
+
+
+def _quantize_bundle(
+    bundle_path: str | Path,
+    calib: str | Path,
+    out: str | Path,
+    opts: QuantOptions | None,
+    *,
+    force: bool,
+    log: Callable[[str], None] | None,
+    progress: Progress | None,
+    eval_cache: str | Path | None,
+) -> dict[str, Any]:
+    """`quantize_bundle` with an open engine."""
     opts = opts or QuantOptions()
     prog = dataclasses.replace(progress or Progress(), elapsed={})
     log = log or prog.write
@@ -276,7 +327,10 @@ def quantize_bundle(
 
                 def fp32_run() -> dict[str, Any]:
                     return _evaluate(
-                        fp32.path, data, opts.eval_split, prog.callback("eval fp32", "clip")
+                        fp32.path,
+                        data,
+                        opts.eval_split,
+                        prog.callback("eval fp32", "clip"),
                     )
 
                 if eval_cache is None:

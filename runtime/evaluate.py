@@ -22,6 +22,13 @@ head_state.py) is passed to `run_clip`.
   of one frame of that clip (stage "total" of `run_clip`, microseconds), so the response is
   (T_detection - T_occurrence) in stream time plus the measured per-frame latency.
 
+Where clips run: ``engine`` (`eventad.runtime.engine`): serial (this process) or Ray (one task
+per clip on a pool of actors). Both run the same per-clip function (`ClipEvaluator`: opens the
+bundle once per process) and the same merge (`merge_outcomes`, clips in the split's order), so
+the rows and score metrics do not depend on the engine; a clip that raises is reported in
+``clips_failed`` and left out (docs/scale.md). ``dataset_dir`` may be a DoTA or ROL folder
+(`eventad.runtime.datasets`).
+
 Object labels come from the clip (`Clip.object_labels`: risky track inside the anomaly window).
 The result also carries per-clip score series and per-frame stage latencies for the report;
 `write_run` stores them as a run folder (docs/report.md) that `eventad report` reads.
@@ -32,7 +39,8 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-from collections.abc import Callable, Mapping
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -42,7 +50,13 @@ import numpy as np
 from eventad.runtime.atomic import atomic_dir
 from eventad.runtime.errors import InputError
 from eventad.runtime.head_state import check_score_mode
-from eventad.runtime.metrics import ClipScores, EvalOptions, evaluate_clips, throughput
+from eventad.runtime.metrics import (
+    ClipScores,
+    EvalOptions,
+    Throughput,
+    evaluate_clips,
+    throughput,
+)
 from eventad.runtime.pipeline import STAGES, ClipResult, OnnxBackend, run_clip
 
 RUN_FORMAT = "eventad-eval"
@@ -334,6 +348,141 @@ def _precision_label(precision: dict[str, str]) -> str:
 # --------------------------------------------------------------------------------------------
 
 
+@dataclass
+class ClipOutcome:
+    """What one clip gives the merge: its metrics record, report series, per-frame stage
+    latencies (ms), the loop's wall seconds, frames and events. Picklable (Ray ships it)."""
+
+    index: int
+    clip_id: str
+    record: ClipScores
+    series: dict[str, Any]
+    latency_ms: dict[str, list[float]]
+    wall_s: float
+    n_frames: int
+    n_events: int
+
+
+@dataclass(frozen=True)
+class ClipEvaluatorSpec:
+    """How to build the per-clip function in a process: the bundle (a folder path, or
+    `eventad.runtime.engine.FolderBytes` shipped through Ray's object store), the options and
+    the onnxruntime providers (None: the process default)."""
+
+    bundle: Any  # str | FolderBytes
+    options: EvaluateOptions
+    providers: str | None = None
+
+    def build(self) -> ClipEvaluator:
+        return ClipEvaluator(self)
+
+
+class ClipEvaluator:
+    """The per-clip function of both engines: opens the bundle once (`OnnxBackend`), warms it
+    up on its first clip, then ``evaluator(index, clip_id, item) -> ClipOutcome`` for a clip
+    folder path or an in-memory clip ``item``."""
+
+    def __init__(self, spec: ClipEvaluatorSpec) -> None:
+        from eventad.runtime.bundle import load_bundle
+
+        t0 = time.perf_counter()
+        bundle = spec.bundle
+        if not isinstance(bundle, str | Path):
+            bundle = bundle.materialise()
+        self.bundle = load_bundle(bundle)
+        self.cfg = self.bundle.config
+        self.opt = spec.options
+        self.metrics = metric_options(self.opt.metrics, self.opt.score)
+        self.backend = OnnxBackend(self.bundle, threads=self.opt.threads, providers=spec.providers)
+        self.warm = False
+        self.open_s = time.perf_counter() - t0
+
+    def __call__(self, index: int, clip_id: str, item: Any) -> ClipOutcome:
+        opt, cfg = self.opt, self.cfg
+        path = Path(item) if isinstance(item, str | Path) else None
+        if path is not None:
+            clip = read_clip_path(path)
+        elif hasattr(item, "load"):  # a DoTA / ROL video (eventad.runtime.datasets.VideoRef)
+            clip = item.load()
+        else:
+            clip = item
+        if (clip.width, clip.height) != (cfg.sensor.width, cfg.sensor.height):
+            raise InputError(
+                path or f"clip {index}",
+                "clip sensor differs from the bundle's",
+                field="sensor",
+                expected=f"{cfg.sensor.width}x{cfg.sensor.height}",
+                got=f"{clip.width}x{clip.height}",
+            )
+        if not self.warm and opt.warmup_frames:
+            _warm_up(self.backend, clip, cfg, opt.warmup_frames)
+        self.warm = True
+        res = run_clip(
+            clip,
+            self.backend,
+            cfg,
+            decode=opt.decode,
+            score=opt.score,
+            reset_every=opt.reset_every,
+            published_eval=opt.published_eval,
+        )
+        cs = clip_scores(clip, res, clip_id, opt.score)
+        series = clip_series(clip, cs, res, path, self.metrics.mtta_threshold)
+        return ClipOutcome(
+            index,
+            clip_id,
+            cs,
+            series,
+            {s: list(res.latency_ms.get(s, [])) for s in STAGES},
+            res.wall_s,
+            len(res.frames),
+            res.events,
+        )
+
+
+def clip_items(
+    dataset_dir: str | Path | None, split: str, clips: list | None = None
+) -> list[tuple[int, str, Any]]:
+    """The work items of a split, in the split's order: (index, clip id, clip folder path, a
+    DoTA / ROL `VideoRef`, or an in-memory clip). Ids are the folder / video names
+    (``clip<i>`` for clips without a path), made unique by appending ``-<index>``."""
+    if clips is None:
+        from eventad.runtime.datasets import split_items
+
+        pairs = split_items(dataset_dir, split)
+        names = [n for n, _ in pairs]
+        entries: list[Any] = [e for _, e in pairs]
+    else:
+        entries = list(clips)
+        names = [clip_name(c, f"clip{i:04d}") for i, c in enumerate(entries)]
+    seen: set[str] = set()
+    items = []
+    for i, (name, entry) in enumerate(zip(names, entries, strict=True)):
+        cid = f"{name}-{i}" if name in seen else name
+        seen.add(cid)
+        items.append((i, cid, str(entry) if isinstance(entry, Path) else entry))
+    return items
+
+
+def merge_outcomes(
+    outcomes: Sequence[ClipOutcome], metrics: EvalOptions
+) -> tuple[dict[str, Any], Throughput, dict[str, list[float]], list[dict[str, Any]]]:
+    """The one merge of both engines: clips in index order (the split's order) -> (metrics
+    table, throughput, latency samples per stage, per-clip series)."""
+    ordered = sorted(outcomes, key=lambda o: o.index)
+    samples: dict[str, list[float]] = {s: [] for s in STAGES}
+    for o in ordered:
+        for s in STAGES:
+            samples[s].extend(o.latency_ms.get(s, []))
+    table = evaluate_clips([o.record for o in ordered], metrics)
+    thr = throughput(
+        sum(o.n_frames for o in ordered),
+        sum(o.wall_s for o in ordered),
+        sum(o.n_events for o in ordered),
+    )
+    return table, thr, samples, [o.series for o in ordered]
+
+
 def evaluate_bundle(
     bundle_path: str | Path,
     dataset_dir: str | Path,
@@ -342,74 +491,68 @@ def evaluate_bundle(
     *,
     progress: Callable[[int, int, str], None] | None = None,
     clips: list | None = None,
+    engine: Any = None,
+    providers: str | None = None,
 ) -> dict[str, Any]:
     """Run ``bundle_path`` over every clip of ``split`` and return the paper's table and more.
 
     Keys: auc, ap, auc_frame, mtta_s, fps, mresponse_s (the table), events_per_s, counts
     (clips, frames, objects, events ...), metrics (the full `evaluate_clips` output),
     throughput, latency_ms {stage: p50/p90/p99/mean/max/n} (per frame, milliseconds),
-    latency_samples_ms {stage: [per-frame ms]}, clips (per-clip score series), bundle,
-    dataset, split, options. ``options``: `EvaluateOptions`, or just the metric
-    `EvalOptions` (or a dict of its keys). ``progress(i, n, clip_id)`` after each clip.
-    ``clips``: in-memory clips to use instead of reading the split (tests); each needs the
-    `eventad.runtime.clip.Clip` interface.
+    latency_samples_ms {stage: [per-frame ms]}, clips (per-clip score series, with
+    ``clip_s`` and ``worker``), bundle, dataset, split, options, and the run's engine,
+    workers, wall_s, clips_failed [{clip, error}], clips_covered [ids] (the clips the metrics
+    cover). ``options``: `EvaluateOptions`, or just the metric `EvalOptions` (or a dict of its
+    keys). ``progress(i, n, clip_id)`` after each clip. ``clips``: in-memory clips to use
+    instead of reading the split (tests); each needs the `eventad.runtime.clip.Clip`
+    interface. ``engine``: an open `eventad.runtime.engine` engine, or an `EngineOptions`
+    (opened and closed here); None = serial. ``dataset_dir``: our dataset folder, or a
+    DoTA / ROL folder (`eventad.runtime.datasets`). A clip that raises is reported in
+    clips_failed and left out of the metrics; all clips failing is an InputError.
     """
     from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.engine import EngineOptions, FolderBytes, open_engine
 
+    if engine is None or isinstance(engine, EngineOptions):
+        with open_engine(engine) as eng:
+            return evaluate_bundle(
+                bundle_path,
+                dataset_dir,
+                split,
+                options,
+                progress=progress,
+                clips=clips,
+                engine=eng,
+                providers=providers,
+            )
+    t0 = time.perf_counter()
     opt = _options(options)
     metrics = metric_options(opt.metrics, opt.score)
-    bundle = load_bundle(bundle_path)
+    bundle = load_bundle(bundle_path)  # verified once: a bad bundle fails before any clip
     cfg = bundle.config
-    backend = OnnxBackend(bundle, threads=opt.threads)
-    if clips is None:
-        paths: list[Path | None] = list(split_paths(dataset_dir, split))
-        loader: Callable[[int], object] = lambda i: read_clip_path(paths[i])  # noqa: E731
-    else:
-        paths = [None] * len(clips)
-        loader = clips.__getitem__
-    records: list[ClipScores] = []
-    series: list[dict[str, Any]] = []
-    samples: dict[str, list[float]] = {s: [] for s in STAGES}
-    wall_s = 0.0
-    n_frames = n_events = 0
-    seen: set[str] = set()
-    for i in range(len(paths)):
-        clip = loader(i)
-        if (clip.width, clip.height) != (cfg.sensor.width, cfg.sensor.height):
-            raise InputError(
-                paths[i] or f"clip {i}",
-                "clip sensor differs from the bundle's",
-                field="sensor",
-                expected=f"{cfg.sensor.width}x{cfg.sensor.height}",
-                got=f"{clip.width}x{clip.height}",
-            )
-        if i == 0 and opt.warmup_frames:
-            _warm_up(backend, clip, cfg, opt.warmup_frames)
-        cid = clip_name(clip, paths[i].name if paths[i] else f"clip{i:04d}")
-        if cid in seen:
-            cid = f"{cid}-{i}"
-        seen.add(cid)
-        res = run_clip(
-            clip,
-            backend,
-            cfg,
-            decode=opt.decode,
-            score=opt.score,
-            reset_every=opt.reset_every,
-            published_eval=opt.published_eval,
+    items = clip_items(dataset_dir, split, clips)
+    if engine.name == "ray" and opt.threads is None:
+        opt = replace(opt, threads=1)  # one onnxruntime thread per Ray worker (1 CPU each)
+    ships = engine.name == "ray" and engine.options.ships_bytes
+    source = FolderBytes.from_dir(bundle_path) if ships else str(Path(bundle_path).resolve())
+    spec = ClipEvaluatorSpec(source, opt, providers)
+    mapped = engine.map(spec, items, progress)
+    outcomes = list(mapped.values.values())
+    failed = [{"clip": f["clip"], "error": f["error"]} for f in mapped.failed]
+    if not outcomes:
+        first = failed[0] if failed else {"clip": "-", "error": "no clips"}
+        raise InputError(
+            dataset_dir if clips is None else "clips",
+            f"every clip failed ({len(failed)}); first: {first['clip']}: {first['error']}",
+            field="split",
         )
-        cs = clip_scores(clip, res, cid, opt.score)
-        records.append(cs)
-        series.append(clip_series(clip, cs, res, paths[i], metrics.mtta_threshold))
-        for s in STAGES:
-            samples[s].extend(res.latency_ms.get(s, []))
-        wall_s += res.wall_s
-        n_frames += len(res.frames)
-        n_events += res.events
-        if progress:
-            progress(i + 1, len(paths), cid)
-    table = evaluate_clips(records, metrics)
-    thr = throughput(n_frames, wall_s, n_events)
+    table, thr, samples, series = merge_outcomes(outcomes, metrics)
+    for s, o in zip(series, sorted(outcomes, key=lambda o: o.index), strict=True):
+        timing = mapped.timings.get(o.index, {})
+        s["clip_s"] = timing.get("s")  # read + loop + scoring, seconds (with open_s)
+        s["open_s"] = timing.get("open_s")  # opening the bundle (a worker's first clip)
+        s["cpu_s"] = timing.get("cpu_s")  # CPU seconds of the worker process meanwhile
+        s["worker"] = timing.get("worker")
     counts = {
         k: table[k]
         for k in (
@@ -422,7 +565,8 @@ def evaluate_bundle(
             "n_positive_objects",
         )
     }
-    counts["n_events"] = n_events
+    counts["n_events"] = sum(o.n_events for o in outcomes)
+    counts["n_clips_failed"] = len(failed)
     prec = bundle.precision
     return {
         "auc": table["auc"],
@@ -446,11 +590,24 @@ def evaluate_bundle(
             "source": bundle.manifest.get("source"),
         },
         "dataset": None if clips is not None else str(dataset_dir),
+        "dataset_layout": None if clips is not None else _layout(dataset_dir),
         "split": split,
         "score": opt.score,
         "metric_score": "prob" if opt.score == "prob" else "sigmoid(logits[1])",
         "options": _options_dict(opt),
+        "engine": engine.name,
+        "workers": mapped.workers,
+        "engine_startup_s": round(engine.startup_s, 3),
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "clips_failed": failed,
+        "clips_covered": [o.clip_id for o in sorted(outcomes, key=lambda o: o.index)],
     }
+
+
+def _layout(dataset_dir: str | Path) -> str:
+    from eventad.runtime.datasets import detect_layout
+
+    return detect_layout(dataset_dir)
 
 
 def _options_dict(opt: EvaluateOptions) -> dict[str, Any]:

@@ -13,9 +13,9 @@ from eventad.commands.providers import add_providers_argument, apply_providers
 
 HELP = (
     "benchmarks: async (event-by-event runtime), budget (predicted vs measured events/s), "
-    "quantize (fp32 vs int8 per component)"
+    "quantize (fp32 vs int8 per component), eval (serial vs Ray workers)"
 )
-KINDS = ("async", "budget", "quantize")
+KINDS = ("async", "budget", "quantize", "eval")
 
 
 def _module(kind: str):

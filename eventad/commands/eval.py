@@ -1,11 +1,18 @@
 """`eventad eval`: run a bundle over every clip of a dataset split; the paper's table.
 
     eventad eval BUNDLE --data DIR [--split test] [--out RUN_DIR] [--threads N]
-                 [--providers tensorrt,cuda,cpu] [--score prob|logit] --json
+                 [--providers tensorrt,cuda,cpu] [--score prob|logit]
+                 [--engine serial|ray] [--workers N] [--address ADDR] --json
 
 Prints AUC, AP, AUC-Frame, mTTA, FPS and mResponse (keys auc, ap, auc_frame, mtta_s, fps,
 mresponse_s) for fp32 and int8 bundles alike; --out writes the run folder that `eventad
 report` reads (docs/report.md). Definitions: docs/metrics.md.
+
+``--engine ray`` runs one Ray task per clip on a pool of ``--workers`` actors (a local Ray
+runtime, or the cluster at ``--address``); the metrics are those of the serial run (docs/
+scale.md). A clip that fails (after ``--retries``) is listed in ``clips_failed`` and left out
+of the metrics (``clips_covered`` names the clips they cover); the command then exits 1.
+``--data`` is our dataset folder, or a DoTA / ROL folder read in place (docs/scale.md).
 """
 
 from __future__ import annotations
@@ -20,7 +27,11 @@ HELP = "evaluate a bundle on a dataset split: AUC, AP, AUC-Frame, mTTA, FPS, mRe
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bundle", metavar="BUNDLE", help="bundle folder (eventad export / quantize)")
-    p.add_argument("--data", required=True, help="dataset folder (eventad simulate --dataset)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="dataset folder: eventad simulate --dataset, or a DoTA / ROL folder",
+    )
     p.add_argument("--split", default="test", help="split to evaluate (default test)")
     p.add_argument(
         "--out",
@@ -43,6 +54,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="rol",
         help="AUC-Frame style (default rol)",
     )
+    add_engine_arguments(p)
+
+
+def add_engine_arguments(p: argparse.ArgumentParser) -> None:
+    """--engine, --workers, --address, --retries (shared by eval and quantize)."""
+    p.add_argument(
+        "--engine",
+        choices=("serial", "ray"),
+        default="serial",
+        help="where clips run: serial (this process, default) or ray (one task per clip on a "
+        "Ray pool; pip install .[scale])",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="Ray workers (default: all CPUs of the local machine or the cluster)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="join a Ray cluster: Ray's address (auto, HOST:6379, ray://HOST:10001); "
+        "default: start a local Ray runtime",
+    )
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="extra attempts of a clip that fails before it is reported (default 1)",
+    )
+
+
+def engine_options(args: argparse.Namespace):
+    """The EngineOptions of ``args`` (InputError for a bad combination)."""
+    from eventad.runtime.engine import EngineOptions
+
+    return EngineOptions(
+        engine=args.engine, workers=args.workers, address=args.address, retries=args.retries
+    )
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -57,6 +107,7 @@ def run(args: argparse.Namespace) -> dict:
     providers = apply_providers(args)  # the default of every session evaluate_bundle makes
     if args.out and Path(args.out).exists() and not args.force:
         raise InputError(args.out, "already exists (use --force to replace it)")
+    engine = engine_options(args)
     options = EvaluateOptions(
         metrics=EvalOptions(frame_style=args.frame_style),
         threads=args.threads or None,
@@ -69,7 +120,13 @@ def run(args: argparse.Namespace) -> dict:
     prog = from_args(args)  # a bar on stderr in every output mode; off with --quiet
     with prog.stage("evaluate"):
         result = evaluate_bundle(
-            args.bundle, args.data, args.split, options, progress=prog.callback("eval", "clip")
+            args.bundle,
+            args.data,
+            args.split,
+            options,
+            progress=prog.callback("eval", "clip"),
+            engine=engine,
+            providers=args.providers if args.engine == "ray" else None,
         )
     if args.out:
         with prog.stage("write"):
@@ -78,6 +135,10 @@ def run(args: argparse.Namespace) -> dict:
     out["run_dir"] = args.out
     out["elapsed_s"] = dict(prog.elapsed)
     out["providers"] = providers
+    if out["clips_failed"]:
+        out["exit_code"] = 1  # a partial result: printed, but not a success
+        for f in out["clips_failed"]:
+            prog.write(f"eval: clip {f['clip']} failed: {f['error']}")
     return out
 
 
@@ -99,6 +160,14 @@ def format_human(r: dict) -> str:
         f"events/s {r['events_per_s']:.0f}; latency per frame p50 "
         f"{r['latency_ms'].get('total', {}).get('p50', float('nan')):.1f} ms",
     ]
+    lines.append(
+        f"engine {r.get('engine')} ({r.get('workers')} worker(s)), wall {r.get('wall_s')} s"
+    )
+    if r.get("clips_failed"):
+        lines.append(
+            f"{len(r['clips_failed'])} clip(s) FAILED and left out of the metrics: "
+            + ", ".join(f"{f['clip']} ({f['error']})" for f in r["clips_failed"])
+        )
     if r.get("run_dir"):
         lines.append(f"run folder: {r['run_dir']} (eventad report {r['run_dir']} --out DIR)")
     return "\n".join(lines)

@@ -104,6 +104,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--force", action="store_true", help="replace an existing --out folder")
+    from eventad.commands.eval import add_engine_arguments
+
+    add_engine_arguments(p)  # --engine/--workers/--address/--retries: every e2e evaluation
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -111,6 +114,7 @@ def run(args: argparse.Namespace) -> dict:
 
     require_module("onnx", "quantize")
     require_module("onnxruntime.quantization", "quantize")
+    from eventad.commands.eval import engine_options
     from eventad.quantize.options import QuantOptions
     from eventad.quantize.quantizer import quantize_bundle
     from eventad.runtime.progress import from_args
@@ -139,6 +143,7 @@ def run(args: argparse.Namespace) -> dict:
         force=args.force,
         progress=prog,
         eval_cache=args.eval_cache,
+        engine=engine_options(args),
     )
     keys = (
         "bundle",
@@ -157,6 +162,7 @@ def run(args: argparse.Namespace) -> dict:
         "warnings",
     )
     result = {k: report[k] for k in keys}
+    result["engine"] = report["engine"]
     fb = report["fallback"]
     result["fallback"] = {
         k: fb.get(k) for k in ("needed", "met", "decided_by", "criterion", "resolvable", "checks")
