@@ -202,6 +202,9 @@ def create_session(
     so.log_severity_level = 3
     if threads:
         so.intra_op_num_threads = threads
+    # No spin-waiting between runs: the CNN overlaps the graph kernels (runtime/pipeline.py),
+    # and a spinning intra-op pool would keep the cores the numba kernels need.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if not optimize:
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     source = "<bytes>" if isinstance(model, bytes | bytearray) else str(model)

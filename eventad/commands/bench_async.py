@@ -308,12 +308,20 @@ def _feed(gnn, events, t0: int, t1: int, step_us: int, record: list | None = Non
 def throughput(
     net, events, window_us: int, micro_us: int, t_start: int, stream_us: int, warm_us: int = 100_000
 ) -> dict:
-    """Full-speed updates of ``micro_us`` into ``window_us`` over ``stream_us`` of events."""
+    """Full-speed updates of ``micro_us`` into ``window_us`` over ``stream_us`` of events.
+
+    The row store is sized up front for the stream's largest window plus micro-batch (as a
+    deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing."""
     import numpy as np
 
     from eventad.runtime.incremental import IncrementalGNN
 
-    gnn = IncrementalGNN(net, window_us)
+    t = events["t"]
+    ticks = np.arange(t_start - warm_us, t_start + stream_us + micro_us, micro_us)
+    upto = np.searchsorted(t, ticks, side="right")
+    live = upto - np.searchsorted(t, ticks - window_us, side="right")
+    need = 2 * int(live.max() + np.diff(upto).max(initial=0))
+    gnn = IncrementalGNN(net, window_us, capacity=max(4096, 1 << max(need - 1, 1).bit_length()))
     gnn.set_frame(_random_maps(net))
     _feed(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
     convs = [c for pair in gnn.convs for c in pair]

@@ -21,6 +21,7 @@ import argparse
 
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
+from eventad.commands.threads_arg import add_threads_argument, apply_threads
 
 HELP = "evaluate a bundle on a dataset split: AUC, AP, AUC-Frame, mTTA, FPS, mResponse"
 
@@ -40,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--force", action="store_true", help="replace an existing RUN_DIR")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = default)")
+    add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
         p,
@@ -102,15 +103,14 @@ def run(args: argparse.Namespace) -> dict:
     from eventad.runtime.evaluate import EvaluateOptions, evaluate_bundle, summary_of, write_run
     from eventad.runtime.metrics import EvalOptions
 
-    if args.threads < 0:
-        raise InputError("--threads", "", expected=">= 0", got=args.threads)
+    ort_threads = apply_threads(args)  # graph kernels: set here; onnxruntime: per session
     providers = apply_providers(args)  # the default of every session evaluate_bundle makes
     if args.out and Path(args.out).exists() and not args.force:
         raise InputError(args.out, "already exists (use --force to replace it)")
     engine = engine_options(args)
     options = EvaluateOptions(
         metrics=EvalOptions(frame_style=args.frame_style),
-        threads=args.threads or None,
+        threads=ort_threads,
         score=args.score,
         published_eval=args.published_eval,
     )
