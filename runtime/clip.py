@@ -72,25 +72,11 @@ class Clip:
 
     def frame(self, i: int) -> np.ndarray:
         """Frame ``i`` as RGB uint8 [H, W, 3]."""
-        import cv2
-
         if not 0 <= i < self.n_frames:
             raise InputError(
                 self.path, "", field="frame index", expected=f"0..{self.n_frames - 1}", got=i
             )
-        path = self.frame_paths[i]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(path, "not a readable image")
-        if img.shape[:2] != (self.height, self.width):
-            raise InputError(
-                path,
-                "",
-                field="size",
-                expected=f"{self.width}x{self.height}",
-                got=f"{img.shape[1]}x{img.shape[0]}",
-            )
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return read_rgb(self.frame_paths[i], self.width, self.height)
 
     def boxes_at_frame(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Visible objects of frame ``i``.
@@ -332,3 +318,21 @@ def read_dataset(path: str | Path) -> dict[str, list[Path]]:
             clips.append(clip_dir)
         out[name] = clips
     return out
+
+
+def read_rgb(path: str | Path, width: int, height: int) -> np.ndarray:
+    """An image file as RGB uint8 [height, width, 3]; InputError if unreadable or another size."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(path, "not a readable image")
+    if img.shape[:2] != (height, width):
+        raise InputError(
+            path,
+            "",
+            field="size",
+            expected=f"{width}x{height}",
+            got=f"{img.shape[1]}x{img.shape[0]}",
+        )
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from eventad.runtime.clip import read_rgb
 from eventad.runtime.errors import InputError
 
 LAYOUTS = ("eventad", "dota", "rol")
@@ -176,20 +177,7 @@ class AnnotatedClip:
 
     def frame(self, i: int) -> np.ndarray:
         """Frame ``i`` as RGB uint8 [H, W, 3]."""
-        import cv2
-
-        img = cv2.imread(str(self.frame_paths[i]), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(self.frame_paths[i], "not a readable image")
-        if img.shape[:2] != (self.height, self.width):
-            raise InputError(
-                self.frame_paths[i],
-                "",
-                field="size",
-                expected=f"{self.width}x{self.height}",
-                got=f"{img.shape[1]}x{img.shape[0]}",
-            )
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return read_rgb(self.frame_paths[i], self.width, self.height)
 
     def boxes_at_frame(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids int64 [N], boxes float32 [N, 4] x, y, w, h at the frame size)."""

@@ -3,9 +3,13 @@
 Measured per config (tiny, paper; bundles exported from random init unless given) on the events
 of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
 
-* ``events_per_s``: events processed per wall second at full speed into the config's window,
-  per micro-batch duration (1, 5, 50 ms); ``batch_latency_ms`` {p50, p99}: time of one 5 ms
-  micro-batch update;
+* ``events_per_s``: events processed per wall second at full speed into the config's window at
+  50 ms micro-batches on every core; ``events_per_s_by_threads`` {"1", "<cores>"} the same at 1
+  thread and at every core (``identical_across_threads``: the outputs' SHA-256 agree;
+  ``scaling_model``: Amdahl's law fitted to the two, projected to 12 cores); ``stage_ms``: mean
+  ms per 50 ms update by part (graph build, row insertion, stage-0 and pool-1 bookkeeping,
+  pooled stages, the spline kernels of each stage, the rest); ``events_per_s_by_micro_batch``
+  at 1, 5, 50 ms; ``batch_latency_ms`` {p50, p99}: time of one 5 ms micro-batch update;
 * ``incremental_vs_recompute``: a 1 s window, then one 50 ms micro-batch (with the expiry it
   causes): cost of the incremental update vs a from-scratch pass over the new window, in MACs
   and in wall time (our engine from empty, and the batch runtime ``GraphNetwork.run``); the
@@ -328,17 +332,28 @@ def throughput(
     sec0 = {c.key: c.seconds for c in convs}
     mac0 = gnn.macs.copy()
     rec: list = []
-    graph_s = _timed(gnn.graph, "update")
+    parts = {  # exclusive parts of an update (the spline kernels are taken out below)
+        "graph_build": _timed(gnn.graph, "update"),  # neighbour search, expiry, re-search
+        "insert_rows": _timed(gnn, "_insert_rows"),  # image sampling, voxel ids of new events
+        "stage0": _timed(gnn, "_stage0"),  # conv1: CSR, skip, ReLU (its kernel below)
+        "pool1": _timed(gnn, "_pool1"),  # voxel members, pooled inputs, level-1 edges
+        "stages1_4": _timed(gnn, "_compute_levels"),  # layer2..5 and pooling 2..4
+    }
     wall = _feed(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
-    stage_ms = {"graph_build": 1e3 * graph_s[0] / ups}  # neighbour search, expiry, re-search
-    for c in convs:  # spline message kernels, per conv
+    spline: dict[str, float] = {}
+    for c in convs:  # spline message kernels, per stage
         stage = c.key.split(".")[0]
-        stage_ms[f"{stage}.spline"] = (
-            stage_ms.get(f"{stage}.spline", 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
-        )
-    stage_ms["other"] = 1e3 * wall / ups - sum(stage_ms.values())  # pooling, sampling, skip
+        spline[stage] = spline.get(stage, 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
+    stage_ms = {k: 1e3 * v[0] / ups for k, v in parts.items() if v is not None}
+    first = net.stages[0].name
+    if "stage0" in stage_ms:
+        stage_ms["stage0"] -= spline.get(first, 0.0)
+    if "stages1_4" in stage_ms:
+        stage_ms["stages1_4"] -= sum(v for k, v in spline.items() if k != first)
+    stage_ms.update({f"{k}.spline": v for k, v in spline.items()})
+    stage_ms["other"] = 1e3 * wall / ups - sum(stage_ms.values())
     stage_ms["total"] = 1e3 * wall / ups
     macs = gnn.macs.minus(mac0)
     lut_keys = [c.key for c in convs if not c.kernel]
@@ -370,12 +385,15 @@ def throughput(
     }
 
 
-def _timed(obj, name: str) -> list[float]:
-    """Wrap ``obj.name`` so that its wall seconds accumulate in the returned one-item list."""
+def _timed(obj, name: str) -> list[float] | None:
+    """Wrap ``obj.name`` so that its wall seconds accumulate in the returned one-item list
+    (None if ``obj`` has no such method)."""
     import time
 
+    fn = getattr(obj, name, None)
+    if fn is None:
+        return None
     acc = [0.0]
-    fn = getattr(obj, name)
 
     def wrapped(*a, **k):
         t0 = time.perf_counter()

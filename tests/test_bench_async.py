@@ -1,0 +1,44 @@
+"""`eventad bench async` measurement helpers: stage breakdown bookkeeping and thread scaling.
+
+Timings themselves are not asserted (a shared machine); what must hold is the accounting: the
+exclusive parts add up to the update time, every part is non-negative up to timer resolution,
+and the outputs at 1 thread and at every core are bitwise identical.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from eventad.commands import bench_async as ba
+from eventad.runtime.bundle import load_bundle
+
+
+@pytest.fixture(scope="module")
+def stream(tiny_bundle):
+    b = load_bundle(tiny_bundle)
+    cfg = b.config
+    ev = ba.constant_rate_events(200_000, 300_000, cfg.sensor.width, cfg.sensor.height)
+    return b.graph_network(), ev, cfg.graph.window_us
+
+
+def test_stage_ms_adds_up(stream):
+    net, ev, window = stream
+    r = ba.throughput(net, ev, window, 50_000, 150_000, 100_000, warm_us=100_000)
+    sm = r["stage_ms"]
+    parts = {k: v for k, v in sm.items() if k != "total"}
+    assert {"graph_build", "stage0", "pool1", "conv1.spline", "other"} <= set(parts)
+    assert sum(parts.values()) == pytest.approx(sm["total"], rel=1e-9)
+    assert all(v > -1e-3 for v in parts.values()), parts  # exclusive parts: none negative
+    assert r["events"] > 0 and r["events_per_s"] > 0
+
+
+def test_thread_scaling_identical(stream):
+    net, ev, window = stream
+    out = ba.thread_scaling(net, ev, window, 50_000, 150_000, 100_000)
+    assert out["identical"]
+    assert set(out["runs"]) == {str(k) for k in out["threads"]}
+    digests = {r["output_digest"] for r in out["runs"].values()}
+    assert len(digests) == 1
+    if len(out["threads"]) > 1:
+        assert 0.0 <= out["model"]["parallel_fraction"] <= 1.0
+        assert 1.0 <= out["model"]["speedup_12_cores"] <= 12.0
