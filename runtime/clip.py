@@ -96,14 +96,7 @@ class Clip:
 
         ``t_us``: one time for all ids, or one per id. Returns int64 [N].
         """
-        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
-        t = np.broadcast_to(np.asarray(t_us, dtype=np.int64), ids.shape)
-        gt = self.ground_truth
-        if gt["anomaly_start_us"] is None or not gt["risky_track_ids"]:
-            return np.zeros(ids.shape, dtype=np.int64)
-        risky = np.isin(ids, np.asarray(gt["risky_track_ids"], dtype=np.int64))
-        inside = (t >= gt["anomaly_start_us"]) & (t < gt["anomaly_end_us"])
-        return (risky & inside).astype(np.int64)
+        return risky_labels(self.ground_truth, track_ids, t_us)
 
     def frame_labels(self) -> np.ndarray:
         """Per-frame anomaly labels (int64 [T]): 1 inside [anomaly_start_us, anomaly_end_us)."""
@@ -336,3 +329,16 @@ def read_rgb(path: str | Path, width: int, height: int) -> np.ndarray:
             got=f"{img.shape[1]}x{img.shape[0]}",
         )
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def risky_labels(ground_truth: dict, track_ids, t_us) -> np.ndarray:
+    """1 where the track is one of ``risky_track_ids`` and ``t_us`` lies in [anomaly_start_us,
+    anomaly_end_us) of ``ground_truth``; ``t_us`` one time for all ids or one per id; int64 [N]."""
+    ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+    t = np.broadcast_to(np.asarray(t_us, dtype=np.int64), ids.shape)
+    gt = ground_truth
+    if gt["anomaly_start_us"] is None or not gt["risky_track_ids"]:
+        return np.zeros(ids.shape, dtype=np.int64)
+    risky = np.isin(ids, np.asarray(gt["risky_track_ids"], dtype=np.int64))
+    inside = (t >= gt["anomaly_start_us"]) & (t < gt["anomaly_end_us"])
+    return (risky & inside).astype(np.int64)

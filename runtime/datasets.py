@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.clip import read_rgb
+from eventad.runtime.clip import read_rgb, risky_labels
 from eventad.runtime.errors import InputError
 
 LAYOUTS = ("eventad", "dota", "rol")
@@ -187,14 +187,7 @@ class AnnotatedClip:
 
     def object_labels(self, track_ids, t_us) -> np.ndarray:
         """1 where the track is risky and t lies in the anomaly window (int64 [N])."""
-        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
-        t = np.broadcast_to(np.asarray(t_us, dtype=np.int64), ids.shape)
-        gt = self.ground_truth
-        if gt["anomaly_start_us"] is None or not gt["risky_track_ids"]:
-            return np.zeros(ids.shape, dtype=np.int64)
-        risky = np.isin(ids, np.asarray(gt["risky_track_ids"], dtype=np.int64))
-        inside = (t >= gt["anomaly_start_us"]) & (t < gt["anomaly_end_us"])
-        return (risky & inside).astype(np.int64)
+        return risky_labels(self.ground_truth, track_ids, t_us)
 
 
 def _read_names(path: Path) -> list[str]:
