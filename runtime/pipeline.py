@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -154,48 +153,51 @@ def run_clip(
     img = cfg.image
     times = np.asarray(clip.frame_times_us, dtype=np.int64)
     states = TrackStates.from_config(cfg)
-    starts = list(range(0, len(times), chunk))
+    chunks = [list(range(i0, min(i0 + chunk, len(times)))) for i0 in range(0, len(times), chunk)]
 
-    def prepare(i0: int) -> tuple[list, float, float, float]:
-        """Preprocess + CNN of the chunk starting at frame i0: (images, t0, t1, t_cnn_end)."""
-        frames = range(i0, min(i0 + chunk, len(times)))
+    def prepare(frames: list[int]) -> tuple[list, tuple[float, float, float]]:
+        """Preprocess + CNN of a chunk: (images, (preprocess start, CNN start, CNN end))."""
         t0 = time.perf_counter()
         inputs = [preprocess_image(clip.frame(i), img) for i in frames]
         t1 = time.perf_counter()
         images = [backend.image(x) for x in inputs]
-        return images, t0, t1, time.perf_counter()
+        return images, (t0, t1, time.perf_counter())
 
     start_all = time.perf_counter()
     last_done = start_all
-    with (
-        ThreadPoolExecutor(1, thread_name_prefix="eventad-cnn") if pipeline else nullcontext() as ex
-    ):
-        ahead = ex.submit(prepare, starts[0]) if ex and starts else None
-        for k, i0 in enumerate(starts):
-            if ex:
-                images, t0, t1, t2 = ahead.result()
-                if k + 1 < len(starts):
-                    ahead = ex.submit(prepare, starts[k + 1])
-            else:
-                images, t0, t1, t2 = prepare(i0)
-            last_done = _frames_step(
-                clip,
-                backend,
-                cfg,
-                res,
-                states,
-                images,
-                (t0, t1, t2),
-                last_done,
-                frames=list(range(i0, min(i0 + chunk, len(times)))),
-                decode=decode,
-                score=score,
-                reset_every=reset_every,
-                published_eval=published_eval,
-                progress=progress,
-            )
+    prepared = _one_ahead(prepare, chunks) if pipeline else map(prepare, chunks)
+    for frames, (images, stamps) in zip(chunks, prepared, strict=True):
+        last_done = _frames_step(
+            clip,
+            backend,
+            cfg,
+            res,
+            states,
+            images,
+            stamps,
+            last_done,
+            times=times,
+            frames=frames,
+            decode=decode,
+            score=score,
+            reset_every=reset_every,
+            published_eval=published_eval,
+            progress=progress,
+        )
     res.wall_s = time.perf_counter() - start_all
     return res
+
+
+def _one_ahead(fn: Callable, items: list) -> Iterator:
+    """``fn(item)`` for each item in order, item k+1's call running on a second thread while
+    the caller works on item k's result; an exception surfaces when its result is taken."""
+    with ThreadPoolExecutor(1, thread_name_prefix="eventad-cnn") as ex:
+        ahead = ex.submit(fn, items[0]) if items else None
+        for k in range(len(items)):
+            result = ahead.result()
+            if k + 1 < len(items):
+                ahead = ex.submit(fn, items[k + 1])
+            yield result
 
 
 def _frames_step(
@@ -208,6 +210,7 @@ def _frames_step(
     stamps: tuple[float, float, float],
     last_done: float,
     *,
+    times: np.ndarray,
     frames: list[int],
     decode: bool,
     score: str,
@@ -219,7 +222,6 @@ def _frames_step(
     appends to ``res`` and returns the time the chunk finished."""
     g, a = cfg.graph, cfg.anomaly
     width, height = cfg.sensor.width, cfg.sensor.height
-    times = np.asarray(clip.frame_times_us, dtype=np.int64)
     ev_t = clip.events["t"]
     t0, t1, t_cnn = stamps  # preprocess start, CNN start, CNN end (maybe on the other thread)
     t2 = time.perf_counter()  # the graph starts now (after waiting for the CNN, if pipelined)
