@@ -365,11 +365,12 @@ class ClipOutcome:
 
 @dataclass(frozen=True)
 class ClipEvaluatorSpec:
-    """How to build the per-clip function in a process: the bundle (a folder path, or
-    `eventad.runtime.engine.FolderBytes` shipped through Ray's object store), the options and
+    """How to build the per-clip function in a process: the bundle (the driver's loaded
+    `Bundle` on the serial engine, a folder path, or `eventad.runtime.engine.FolderBytes`
+    shipped through Ray's object store), the options and
     the onnxruntime providers (None: the process default)."""
 
-    bundle: Any  # str | FolderBytes
+    bundle: Any  # Bundle (serial) | str | FolderBytes
     options: EvaluateOptions
     providers: str | None = None
 
@@ -383,13 +384,16 @@ class ClipEvaluator:
     folder path or an in-memory clip ``item``."""
 
     def __init__(self, spec: ClipEvaluatorSpec) -> None:
-        from eventad.runtime.bundle import load_bundle
+        from eventad.runtime.bundle import Bundle, load_bundle
 
         t0 = time.perf_counter()
         bundle = spec.bundle
-        if not isinstance(bundle, str | Path):
-            bundle = bundle.materialise()
-        self.bundle = load_bundle(bundle)
+        if isinstance(bundle, Bundle):  # serial: the driver's bundle, already verified
+            self.bundle = bundle
+        else:
+            if not isinstance(bundle, str | Path):
+                bundle = bundle.materialise()
+            self.bundle = load_bundle(bundle)
         self.cfg = self.bundle.config
         self.opt = spec.options
         self.metrics = metric_options(self.opt.metrics, self.opt.score)
@@ -533,8 +537,12 @@ def evaluate_bundle(
     items = clip_items(dataset_dir, split, clips)
     if engine.name == "ray" and opt.threads is None:
         opt = replace(opt, threads=1)  # one onnxruntime thread per Ray worker (1 CPU each)
-    ships = engine.name == "ray" and engine.options.ships_bytes
-    source = FolderBytes.from_dir(bundle_path) if ships else str(Path(bundle_path).resolve())
+    if engine.name == "serial":  # same process: no second read and checksum of every file
+        source: Any = bundle
+    elif engine.options.ships_bytes:
+        source = FolderBytes.from_dir(bundle_path)
+    else:
+        source = str(Path(bundle_path).resolve())
     spec = ClipEvaluatorSpec(source, opt, providers)
     mapped = engine.map(spec, items, progress)
     outcomes = list(mapped.values.values())

@@ -3,7 +3,7 @@
 Shared by those commands (like providers.py): ``add_threads_argument`` adds the flag,
 ``apply_threads`` checks it, sets the graph kernels' count (runtime/threads.py) and returns the
 onnxruntime intra-op count to give each session (None: onnxruntime's default, every core).
-Results do not depend on the count (docs/throughput.md).
+Results do not depend on the count (docs/threads.md).
 """
 
 from __future__ import annotations
