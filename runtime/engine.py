@@ -101,13 +101,6 @@ class MapResult:
     startup_s: float = 0.0
 
 
-def ray_available() -> bool:
-    """True when ``import ray`` would succeed (nothing is imported)."""
-    import importlib.util
-
-    return importlib.util.find_spec("ray") is not None
-
-
 class ItemError(Exception):
     """An item's failure as it crosses processes: the original ``Type: message`` as text
     (the project's InputError does not pickle: its constructor takes keywords)."""
