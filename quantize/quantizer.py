@@ -17,7 +17,6 @@
 
 from __future__ import annotations
 
-import contextvars
 import copy
 import dataclasses
 import math
@@ -91,22 +90,20 @@ def _eval_paths(data: DataSource, split: str) -> list[Path] | None:
     return list(data.splits[split])
 
 
-_ENGINE: contextvars.ContextVar[Any] = contextvars.ContextVar("quantize_engine", default=None)
-
-
 def _evaluate(
     bundle_dir: Path,
     data: DataSource,
     split: str,
     progress: Callable[[int, int, str], None] | None = None,
+    engine: Any = None,
 ) -> dict[str, Any]:
-    """`evaluate_bundle` on ``split`` with the run's engine (`_ENGINE`: the open engine of the
-    `quantize_bundle` call; unset = serial). Every clip must be scored: candidates are compared
+    """`evaluate_bundle` on ``split`` on ``engine`` (the open engine of the `quantize_bundle`
+    call; None = serial). Every clip must be scored: candidates are compared
     on the same clips, so a failed clip is an InputError naming it (not a partial metric)."""
     from eventad.runtime.evaluate import evaluate_bundle
 
     try:
-        ev = evaluate_bundle(bundle_dir, data.path, split, progress=progress, engine=_ENGINE.get())
+        ev = evaluate_bundle(bundle_dir, data.path, split, progress=progress, engine=engine)
     except InputError as exc:
         raise InputError(
             data.path, f"split {split!r} cannot be evaluated ({exc})", field="--eval-split"
@@ -219,20 +216,17 @@ def quantize_bundle(
     fallback check. Calibration recording stays in this process (docs/scale.md).
     """
     with open_engine(engine) as eng:
-        token = _ENGINE.set(eng)
-        try:
-            report = _quantize_bundle(
-                bundle_path,
-                calib,
-                out,
-                opts,
-                force=force,
-                log=log,
-                progress=progress,
-                eval_cache=eval_cache,
-            )
-        finally:
-            _ENGINE.reset(token)
+        report = _quantize_bundle(
+            bundle_path,
+            calib,
+            out,
+            opts,
+            force=force,
+            log=log,
+            progress=progress,
+            eval_cache=eval_cache,
+            engine=eng,
+        )
     report["engine"] = {"engine": eng.name, "workers": eng.workers, "startup_s": eng.startup_s}
     return report
 
@@ -247,6 +241,7 @@ def _quantize_bundle(
     log: Callable[[str], None] | None,
     progress: Progress | None,
     eval_cache: str | Path | None,
+    engine: Any,
 ) -> dict[str, Any]:
     """`quantize_bundle` with an open engine."""
     opts = opts or QuantOptions()
@@ -331,6 +326,7 @@ def _quantize_bundle(
                         data,
                         opts.eval_split,
                         prog.callback("eval fp32", "clip"),
+                        engine=engine,
                     )
 
                 if eval_cache is None:
@@ -348,7 +344,7 @@ def _quantize_bundle(
             with prog.stage("evaluate_int8"):
                 log("evaluating int8 ...")
                 int8_eval = _evaluate(
-                    cand, data, opts.eval_split, prog.callback("eval int8", "clip")
+                    cand, data, opts.eval_split, prog.callback("eval int8", "clip"), engine=engine
                 )
                 n_e2e += 1
                 delta = end_to_end_delta(fp32_eval, int8_eval)
@@ -386,6 +382,7 @@ def _quantize_bundle(
                     data,
                     opts.eval_split,
                     prog.callback(f"check {n_checks['n']}: {len(floats)} float", "clip"),
+                    engine=engine,
                 )
                 d = end_to_end_delta(fp32_eval, ev)
                 cands.get(floats).update(eval=ev, delta=d)
@@ -451,7 +448,11 @@ def _quantize_bundle(
                 with prog.stage("confirm"):
                     log(f"confirming {len(float_layers)} float layer(s) end to end ...")
                     chosen["eval"] = _evaluate(
-                        cand, data, opts.eval_split, prog.callback("eval chosen", "clip")
+                        cand,
+                        data,
+                        opts.eval_split,
+                        prog.callback("eval chosen", "clip"),
+                        engine=engine,
                     )
                     chosen["delta"] = end_to_end_delta(fp32_eval, chosen["eval"])
                     n_e2e += 1

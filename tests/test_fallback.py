@@ -175,7 +175,7 @@ def _fake_evaluate(auc_fp32: float, cost: float, gain: float, n_clips: int, spre
 
     calls: list = []
 
-    def fake(bundle_dir, data, split, progress=None):
+    def fake(bundle_dir, data, split, progress=None, engine=None):
         calls.append(bundle_dir)
         q = load_bundle(bundle_dir).manifest.get("quantization")
         k = 0 if q is None else len(q["float_layers"])

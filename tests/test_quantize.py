@@ -326,7 +326,7 @@ def test_fallback_search_order_and_failure():
 def _fake_evaluate(auc_fp32: float, cost: float, gain: float):
     """An evaluate_bundle stand-in: int8 AUC = fp32 - cost + gain x (float layers)."""
 
-    def fake(bundle_dir, data, split, progress=None):
+    def fake(bundle_dir, data, split, progress=None, engine=None):
         m = load_bundle(bundle_dir).manifest
         q = m.get("quantization")
         auc = auc_fp32 if q is None else auc_fp32 - cost + gain * len(q["float_layers"])
