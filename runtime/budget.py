@@ -57,6 +57,14 @@ DEFAULT_EFFICIENCY = {
 }
 #: graph stage on a chip's CPU cores without a ``cpu_gather_efficiency`` entry (assumption)
 DEFAULT_CPU_GATHER_EFFICIENCY = 0.05
+#: share p of one async graph update that runs in parallel, for a profile without a
+#: ``cpu_parallel_fraction`` entry: the Amdahl fit of ``eventad bench async`` 1 vs 2 threads
+#: (``scaling_model.parallel_fraction``) on the development host (docs/budget.md "Engines")
+DEFAULT_CPU_PARALLEL_FRACTION = 0.45
+DEFAULT_CPU_PARALLEL_SOURCE = (
+    "eventad bench async --configs tiny,paper --parts graph: scaling_model.parallel_fraction "
+    "0.44-0.47 on the 2-core development host, 2026-12-14"
+)
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)
 PAPER_MFLOPS_PER_EVENT = 8.732
@@ -179,6 +187,7 @@ class BudgetOptions:
     mode: str = "async"  # "async": event-by-event updates | "batch": one graph per frame
     micro_batch_ms: float = 5.0  # async: stream time per graph update
     head_rate_ms: float | None = 5.0  # async: head evaluations between frames (None: frames only)
+    cpu_parallel_fraction: float | None = None  # graph on the cpu: Amdahl's p (None: profile's)
 
     def check(self) -> BudgetOptions:
         def bad(flag: str, expected: str, got: object) -> InputError:
@@ -213,6 +222,9 @@ class BudgetOptions:
             raise bad("--micro-batch-ms", "> 0", self.micro_batch_ms)
         if self.head_rate_ms is not None and not self.head_rate_ms > 0:
             raise bad("--head-rate-ms", "> 0 (or none: frames only)", self.head_rate_ms)
+        p = self.cpu_parallel_fraction
+        if p is not None and not 0 <= p <= 1:
+            raise bad("--cpu-parallel-fraction", "0 <= p <= 1", p)
         return self
 
 
@@ -768,21 +780,63 @@ def _efficiency(
 
 @dataclass(frozen=True)
 class GraphEngine:
-    """Where the graph stage is budgeted: ``figure`` None = on the CNN/head engine."""
+    """Where the graph stage is budgeted: ``figure`` None = on the CNN/head engine.
+
+    On the cpu, ``scaling`` holds Amdahl's law over the figure's cores n with the parallel
+    share p of an update: speedup S = 1 / ((1 - p) + p / n), and the graph stage gets
+    ``usable_tops`` = peak x S / n (the peak sums n cores; S of them do graph work)."""
 
     engine: str
     figure: ComputeFigure | None
     efficiency: float | None  # the graph's planning factor on ``figure`` (None: e_gather)
     notes: tuple[str, ...]
+    scaling: dict[str, Any] | None = None
+
+    @property
+    def usable_tops(self) -> float | None:
+        if self.figure is None:
+            return None
+        return self.figure.value * (1.0 if self.scaling is None else self.scaling["share"])
+
+
+def amdahl(p: float, n: int) -> float:
+    """Speedup of n cores when a share p of the work runs in parallel: 1 / ((1 - p) + p / n)."""
+    return 1.0 / ((1.0 - p) + p / n)
+
+
+def _cpu_scaling(profile: Profile, options: BudgetOptions, cores: int | None) -> dict[str, Any]:
+    """Amdahl's factors of the graph stage on ``cores`` CPU cores: p from --cpu-parallel-fraction,
+    else the profile's ``cpu_parallel_fraction``, else DEFAULT_CPU_PARALLEL_FRACTION."""
+    if options.cpu_parallel_fraction is not None:
+        p, source = options.cpu_parallel_fraction, "--cpu-parallel-fraction"
+    else:
+        a = profile.assumption("cpu_parallel_fraction", options.precision)
+        if a is None:
+            p, source = (
+                DEFAULT_CPU_PARALLEL_FRACTION,
+                f"budget default ({DEFAULT_CPU_PARALLEL_SOURCE})",
+            )
+        else:
+            p, source = a.value, f"profile ({a.source or a.note})"
+    n = 1 if cores is None else cores
+    s = amdahl(p, n)
+    return {
+        "cores": cores,
+        "parallel_fraction": p,
+        "speedup": s,
+        "share": s / n,
+        "source": source,
+    }
 
 
 def select_graph_engine(
     profile: Profile, options: BudgetOptions, mode: str | None, dense: Selection | None
 ) -> GraphEngine:
     """The graph stage's engine (docs/budget.md "Engines"): with ``graph_engine = "cpu"`` the
-    profile's dense ``cpu`` figure at the precision (the mode's, else the module's) and its
-    ``cpu_gather_efficiency`` (the host-measured efficiency per core, a planning factor); else,
-    or without a cpu figure, the CNN/head engine with ``gather_efficiency``."""
+    profile's dense ``cpu`` figure at the precision (the mode's, else the module's), its
+    ``cpu_gather_efficiency`` (the host-measured efficiency per core, a planning factor) and
+    Amdahl's scaling over the figure's cores (`_cpu_scaling`); else, or without a cpu figure,
+    the CNN/head engine with ``gather_efficiency``."""
     same = dense.figure.engine if dense is not None else options.engine
     if options.graph_engine != "cpu":
         return GraphEngine(same, None, None, (f"graph stage: on {same} (--graph-engine gpu)",))
@@ -810,6 +864,12 @@ def select_graph_engine(
             f"efficiency per core ({a.source or a.note})"
             + ("; an assumption for this chip" if a.assumption else "")
         )
+    scaling = _cpu_scaling(profile, options, c.cores)
+    notes.append(
+        f"cpu scaling: Amdahl p = {scaling['parallel_fraction']:g} over "
+        f"{scaling['cores']} cores -> {scaling['speedup']:.2f}x one core = "
+        f"{100 * scaling['share']:.0f}% of the all-core peak ({scaling['source']})"
+    )
     fig = c.figure
     notes.insert(
         0,
@@ -818,7 +878,7 @@ def select_graph_engine(
         + ("; rests on an interpretation (assumption = true)" if fig.assumption else "")
         + ")",
     )
-    return GraphEngine("cpu", c, e, tuple(notes))
+    return GraphEngine("cpu", c, e, tuple(notes), scaling)
 
 
 def _levels(fn) -> dict[str, float]:
@@ -875,7 +935,8 @@ def _row(
         eff_notes = [n for n in eff_notes if not n.startswith(("gather_eff", "async_gather"))]
         eff["gather_efficiency"] = ge.efficiency  # the graph's factor on its own engine
         required_peak = {
-            k: (v / ge.efficiency + frame_ops / eff["dense_efficiency"]) / 1e12
+            k: (v / ge.efficiency / ge.scaling["share"] + frame_ops / eff["dense_efficiency"])
+            / 1e12
             for k, v in graph_ops.items()
         }
     pm = profile.mode(mode) if mode is not None else None
@@ -930,14 +991,20 @@ def _row(
         notes.append(sel.note)
     dense_engine = fig.engine
     if split:
-        cpu_tops = ge.figure.value
+        cpu_tops = ge.usable_tops
         u_dense = frame_ops / eff["dense_efficiency"] / (avail * 1e12)
         u_graph = {
             k: v / ge.efficiency / (cpu_tops * 1e12) + overhead for k, v in graph_ops.items()
         }
         util = {k: max(u_dense, u_graph[k]) for k in LOAD_LEVELS}
         engines = {
-            "cpu": {"stages": ["graph"], "available_tops": cpu_tops, "utilisation": u_graph},
+            "cpu": {
+                "stages": ["graph"],
+                "available_tops": ge.figure.value,
+                "usable_tops": cpu_tops,
+                "scaling": ge.scaling,
+                "utilisation": u_graph,
+            },
             dense_engine: {
                 "stages": ["cnn", "head"],
                 "available_tops": avail,
@@ -990,10 +1057,10 @@ def _row(
         bound=bound,
         verdict=verdict(binding["normal"], binding[lvl], options.max_utilisation),
         latency=latency_estimate(
-            work, load, eff, avail, binding, graph_tops=ge.figure.value if split else None
+            work, load, eff, avail, binding, graph_tops=ge.usable_tops if split else None
         ),
         max_events_per_s=max_event_rate(
-            work, eff, avail, bw, options, overhead, graph_tops=ge.figure.value if split else None
+            work, eff, avail, bw, options, overhead, graph_tops=ge.usable_tops if split else None
         ),
         assumptions=notes + list(ge.notes) + eff_notes + _work_notes(work, load, options, model),
     )

@@ -34,6 +34,7 @@ ASSUMPTION_NAMES = (
     "async_gather_efficiency",
     "update_overhead_us",
     "cpu_gather_efficiency",
+    "cpu_parallel_fraction",
 )
 #: unit of each planning factor: fractions are 0 < v <= 1; "us" is any duration > 0
 ASSUMPTION_UNITS = {
@@ -43,6 +44,7 @@ ASSUMPTION_UNITS = {
     "async_gather_efficiency": "fraction",
     "update_overhead_us": "us",
     "cpu_gather_efficiency": "fraction",  # graph stage on the CPU engine (docs/budget.md)
+    "cpu_parallel_fraction": "fraction",  # Amdahl's p of the graph stage over the CPU cores
 }
 #: allowed unit per precision: integer formats count ops (TOPS), float formats FLOPs (TFLOPS)
 COMPUTE_UNITS = {
@@ -77,6 +79,7 @@ class ComputeFigure:
     precision: str
     sparsity: str
     figure: Figure
+    cores: int | None = None  # engine "cpu": the cores the figure sums over (Amdahl scaling)
 
     @property
     def value(self) -> float:
@@ -317,7 +320,7 @@ def _compute(ck: _Check, value: Any, key: str, kind: str) -> tuple[ComputeFigure
     seen: set[tuple[str, str, str]] = set()
     for i, item in enumerate(ck.array(value, key)):
         k = f"{key}[{i}]"
-        d = ck.table(item, k, _COMPUTE_REQUIRED, ("derivation", "note", "assumption"))
+        d = ck.table(item, k, _COMPUTE_REQUIRED, ("derivation", "note", "assumption", "cores"))
         engine = ck.choice(d["engine"], f"{k}.engine", ENGINES)
         precision = ck.choice(d["precision"], f"{k}.precision", PRECISIONS)
         sparsity = ck.choice(d["sparsity"], f"{k}.sparsity", SPARSITIES)
@@ -331,8 +334,23 @@ def _compute(ck: _Check, value: Any, key: str, kind: str) -> tuple[ComputeFigure
             )
         seen.add(ident)
         fig = _figure(ck, d, k, COMPUTE_UNITS[precision], kind)
-        out.append(ComputeFigure(engine, precision, sparsity, fig))
+        out.append(ComputeFigure(engine, precision, sparsity, fig, _cores(ck, d, k, engine)))
     return tuple(out)
+
+
+def _cores(ck: _Check, d: dict, key: str, engine: str) -> int | None:
+    """``cores`` of a [[compute]] entry: required for engine "cpu" (the budget scales the graph
+    stage over them by Amdahl's law, docs/budget.md "Engines"), not allowed elsewhere."""
+    if engine != "cpu":
+        if "cores" in d:
+            raise ck.fail(f"{key}.cores", "no cores (only engine 'cpu' has them)", d["cores"])
+        return None
+    if "cores" not in d:
+        raise ck.fail(f"{key}.cores", "the number of CPU cores the figure sums over", "missing")
+    n = d["cores"]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ck.fail(f"{key}.cores", "an integer >= 1", repr(n))
+    return int(n)
 
 
 def _memory(ck: _Check, value: Any, key: str, kind: str) -> Memory:

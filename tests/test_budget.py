@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 
@@ -11,6 +12,7 @@ import pytest
 
 from eventad.cli import main
 from eventad.runtime.budget import (
+    DEFAULT_CPU_PARALLEL_FRACTION,
     BudgetOptions,
     StreamLoad,
     budget_report,
@@ -588,6 +590,7 @@ CPU_BLOCK = """
 engine = "cpu"
 precision = "int8"
 sparsity = "dense"
+cores = {cores}
 value = {cpu_tops}
 unit = "TOPS"
 basis = "derived"
@@ -602,9 +605,11 @@ note = "t"
 """
 
 
-def _split_chip(tmp_path, tops, cpu_tops, gbps=1000.0):
+def _split_chip(tmp_path, tops, cpu_tops, gbps=1000.0, cores=1, extra=""):
     path = tmp_path / "test-chip.toml"
-    path.write_text(CHIP.format(tops=tops, gbps=gbps) + CPU_BLOCK.format(cpu_tops=cpu_tops))
+    path.write_text(
+        CHIP.format(tops=tops, gbps=gbps) + CPU_BLOCK.format(cpu_tops=cpu_tops, cores=cores) + extra
+    )
     return load_profile(path)
 
 
@@ -641,6 +646,61 @@ def test_graph_on_cpu_cnn_on_gpu_by_hand(tmp_path):
     (slow,) = evaluate_chip(_split_chip(tmp_path, gpu / 1e3, cpu), work, load, opts)
     assert slow["max_events_per_s"]["events_per_s"] == 0.0
     assert slow["binds"] == "gpu compute (cnn + head)"
+
+
+PARALLEL_FRACTION = """
+[assumptions.cpu_parallel_fraction]
+value = 0.8
+unit = "fraction"
+assumption = true
+note = "t"
+"""
+
+
+def test_cpu_graph_stage_scales_by_amdahl(tmp_path):
+    """n cores at parallel share p give S = 1 / ((1 - p) + p / n) of one core, not n: the graph
+    utilisation is the one-core-per-share figure divided by S / n; p from the CLI option, else
+    the profile, else the budget default."""
+    opts = BudgetOptions(fps=10, objects=3, head_rate_ms=None, mode="batch")
+    work = estimate_work(model_spec_from_manifest(tiny_manifest()), opts)
+    load = StreamLoad.fixed(1000.0, peak_rate=4000.0)
+    cpu = 2e-4
+    linear = 2 * 622 * 1e3 / 0.02 / (cpu * 1e12)  # every core fully used (the old view)
+    cases = [  # (profile extra, option p, expected p)
+        ("", None, DEFAULT_CPU_PARALLEL_FRACTION),
+        (PARALLEL_FRACTION, None, 0.8),
+        (PARALLEL_FRACTION, 0.5, 0.5),
+        ("", 1.0, 1.0),
+    ]
+    for extra, p_opt, p in cases:
+        chip = _split_chip(tmp_path, 1e-3, cpu, cores=4, extra=extra)
+        o = dataclasses.replace(opts, cpu_parallel_fraction=p_opt).check()
+        (row,) = evaluate_chip(chip, work, load, o)
+        speedup = 1 / ((1 - p) + p / 4)
+        sc = row["engines"]["cpu"]["scaling"]
+        assert sc["cores"] == 4 and sc["parallel_fraction"] == pytest.approx(p)
+        assert sc["speedup"] == pytest.approx(speedup)
+        assert row["engines"]["cpu"]["usable_tops"] == pytest.approx(cpu * speedup / 4)
+        assert row["engines"]["cpu"]["available_tops"] == pytest.approx(cpu)
+        u = row["engines"]["cpu"]["utilisation"]["normal"]
+        assert u == pytest.approx(linear * 4 / speedup)
+        assert row["max_events_per_s"]["events_per_s"] == pytest.approx(
+            cpu * speedup / 4 * 1e12 * 0.02 / (2 * 622)
+        )
+        assert any(f"Amdahl p = {p:g} over 4 cores" in a for a in row["assumptions"])
+    with pytest.raises(InputError, match="--cpu-parallel-fraction"):
+        BudgetOptions(cpu_parallel_fraction=1.5).check()
+
+
+def test_cpu_figure_needs_its_cores(tmp_path):
+    path = tmp_path / "test-chip.toml"
+    text = CHIP.format(tops=1e-3, gbps=1e3) + CPU_BLOCK.format(cpu_tops=1e-4, cores=4)
+    path.write_text(text.replace("cores = 4\n", ""))
+    with pytest.raises(InputError, match=r"cores.*number of CPU cores"):
+        load_profile(path)
+    path.write_text(text.replace("cores = 4", "cores = 0"))
+    with pytest.raises(InputError, match=r"cores.*integer >= 1"):
+        load_profile(path)
 
 
 def test_graph_engine_gpu_is_the_single_engine_view(tmp_path):
@@ -681,6 +741,19 @@ def test_shipped_rows_name_the_engine_per_stage():
         BudgetOptions(engine="dla"),
     )
     assert dla["stages"] == {"graph": "cpu", "cnn": "dla", "head": "dla"}
+
+
+def test_cli_cpu_parallel_fraction(capsys, bundle):
+    base = ["profile", str(bundle), "--chip", "jetson-agx-orin-64gb", "--rate", "1e5", "--json"]
+    got = {}
+    for p in ("0.5", "1"):
+        assert main([*base, "--cpu-parallel-fraction", p]) == 0
+        got[p] = json.loads(capsys.readouterr().out)["chips"][0]["engines"]["cpu"]
+    assert got["1"]["scaling"]["speedup"] == pytest.approx(12)
+    assert got["0.5"]["scaling"]["speedup"] == pytest.approx(1 / (0.5 + 0.5 / 12))
+    ratio = got["0.5"]["utilisation"]["normal"] / got["1"]["utilisation"]["normal"]
+    assert ratio == pytest.approx(12 * (0.5 + 0.5 / 12))
+    assert main([*base, "--cpu-parallel-fraction", "2"]) == 2
 
 
 def test_cli_graph_engine(capsys, bundle):

@@ -90,6 +90,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "for a future GPU graph kernel)",
     )
     parser.add_argument(
+        "--cpu-parallel-fraction",
+        type=float,
+        metavar="P",
+        help="graph stage on the cpu: the share of an update that runs in parallel (Amdahl's p; "
+        "default: the profile's cpu_parallel_fraction, else the development host's measured "
+        "0.45; measure yours with `eventad bench async --json`, scaling_model.parallel_fraction)",
+    )
+    parser.add_argument(
         "--degree",
         type=float,
         metavar="D",
@@ -272,6 +280,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         precision=args.precision,
         engine=args.engine,
         graph_engine=args.graph_engine,
+        cpu_parallel_fraction=args.cpu_parallel_fraction,
         fps=fps,
         objects=int(round(objects)),
         degree=args.degree,
@@ -559,6 +568,7 @@ def format_human(result: dict[str, Any]) -> str:
         + f"; work from {work['work_source']}",
         f"precision {opts['precision']} dense, engine {opts['engine']} (cnn, head), graph engine "
         f"{opts.get('graph_engine', 'gpu')}; need@eff = required / sustained efficiency; "
+        "avail graph on the cpu = its peak x Amdahl speedup / cores; "
         f"verdict on the {lvl} load",
         "",
     ]
@@ -622,5 +632,8 @@ def _avail(c: dict) -> str:
     """The available TOPS of the graph's engine and of the CNN/head engine (one when shared)."""
     eng = c.get("engines") or {}
     if "cpu" in eng and len(eng) == 2:
-        return f"{_num(eng['cpu']['available_tops'])} / {_num(c['available_tops'])}"
+        cpu = eng["cpu"]
+        return (
+            f"{_num(cpu.get('usable_tops', cpu['available_tops']))} / {_num(c['available_tops'])}"
+        )
     return _num(c["available_tops"])
