@@ -1,7 +1,12 @@
 """The batch loop with and without the pipelined CNN: frames/s, stage latencies, identical rows.
 
     .venv/bin/python bench/bench_pipeline.py [--bundle DIR --clip DIR] [--config paper]
-        [--repeats 2] [--out bench/results/pipeline.json]
+        [--repeats 2] [--mode batch|async] [--out bench/results/pipeline[-async].json]
+
+``--mode async``: the asynchronous loop (`run_clip_async`, max speed, 5 ms micro-batches, head
+ticks every 5 ms) with ``overlap_frames`` off and on (the CNN beside the graph updates,
+runtime/realtime.py), alternating the same way: the JSON holds the wall seconds and events/s of
+every pass, whether every row was identical, and the p50 update latency and CNN wait.
 
 Without ``--bundle``/``--clip``: a random-init bundle of ``--config`` and a rush-out clip at its
 sensor size, made in a temporary folder (the bench async helpers).
@@ -32,8 +37,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--clip")
     p.add_argument("--config", default="paper")
     p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "pipeline.json"))
+    p.add_argument("--mode", choices=("batch", "async"), default="batch")
+    p.add_argument("--out")
     args = p.parse_args(argv)
+    name = "pipeline.json" if args.mode == "batch" else "pipeline-async.json"
+    args.out = args.out or str(Path(__file__).parent / "results" / name)
     with tempfile.TemporaryDirectory(prefix="eventad-bench-") as tmp:
         return measure(args, Path(tmp))
 
@@ -52,6 +60,8 @@ def measure(args: argparse.Namespace, tmp: Path) -> int:
         args.clip = str(simulate(0, tmp / "clip", cfg.sensor.width, cfg.sensor.height))
     clip = read_clip(args.clip)
     backend = OnnxBackend(b)
+    if args.mode == "async":
+        return measure_async(args, b, clip, backend)
     run_clip(clip, backend, b.config, pipeline=False)  # warm-up (compile, session start)
     fps: dict[str, list[float]] = {"serial": [], "pipelined": []}
     rows, lat = {}, {}
@@ -77,6 +87,51 @@ def measure(args: argparse.Namespace, tmp: Path) -> int:
     for i, r in enumerate(result["ratio"]):
         print(f"{i:<10d} {fps['serial'][i]:8.2f} {fps['pipelined'][i]:8.2f} {r:8.2f}")
     print(f"identical rows: {result['identical']}; p50 ms (pipelined): {lat['pipelined']}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def measure_async(args: argparse.Namespace, b, clip, backend) -> int:
+    """``overlap_frames`` off and on, alternating; writes ``args.out``."""
+    import numpy as np
+
+    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+
+    def once(overlap: bool):
+        return run_clip_async(clip, backend, b.config, RealtimeOptions(overlap_frames=overlap))
+
+    once(False)  # warm-up (compile, session start)
+    walls: dict[str, list[float]] = {"serial": [], "overlap": []}
+    rows, lat = {}, {}
+    for _ in range(args.repeats):
+        for name, flag in (("serial", False), ("overlap", True)):
+            r = once(flag)
+            walls[name].append(r.wall_s)
+            rows[name] = r.rows
+            lat[name] = {
+                k: float(np.median([u[k] for u in r.updates if k in u] or [0.0]))
+                for k in ("latency_ms", "frame_wait_ms")
+            }
+    n_events = int(clip.events.size)
+    result = {
+        "bundle": str(args.bundle),
+        "clip": str(args.clip),
+        "mode": "async",
+        "events": n_events,
+        "frames": len(clip.frame_times_us),
+        "wall_s": walls,
+        "events_per_s": {k: [n_events / w for w in v] for k, v in walls.items()},
+        "ratio": [s / o for s, o in zip(walls["serial"], walls["overlap"])],
+        "identical": rows["serial"] == rows["overlap"],
+        "update_p50_ms": lat,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out) as tmp:
+        Path(tmp).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"{'pass':10s} " + " ".join(f"{k:>9s}" for k in ("serial_s", "overlap_s", "ratio")))
+    for i, r in enumerate(result["ratio"]):
+        print(f"{i:<10d} {walls['serial'][i]:9.2f} {walls['overlap'][i]:9.2f} {r:9.2f}")
+    print(f"identical rows: {result['identical']}; p50 ms: {lat}")
     print(f"wrote {args.out}")
     return 0
 

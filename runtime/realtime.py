@@ -28,12 +28,23 @@ policy applies (every dropped event is counted):
 
 A hard cap ``max_window_events`` on the live window bounds memory whatever the policy: new events
 beyond it are dropped (counted as ``dropped_window``).
+
+Overlap (``overlap_frames``, default on). The graph update at a frame's boundary samples the
+previous frame's maps (the new maps become current after it), so the frame's preprocessing and
+CNN run on a second thread while that update runs; with ``max_speed`` (a replay: every frame is
+already there) the next frame's CNN also starts as soon as the current one is taken, so it runs
+beside all the updates between the two frames. The maps still become current at the frame's
+boundary, so the results are those of the serial loop, bit for bit; onnxruntime and the numba
+kernels release the GIL. The update's ``latency_ms`` includes any wait for the CNN
+(``frame_wait_ms``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -62,6 +73,7 @@ class RealtimeOptions:
     overload: str = "drop-oldest"
     max_window_events: int = 1_000_000
     max_subsample: int = 8
+    overlap_frames: bool = True  # the CNN of a frame runs beside the graph update (docstring)
 
     def __post_init__(self) -> None:
         if self.micro_batch_us <= 0:
@@ -288,6 +300,46 @@ class FrameFeed:
     image: Callable[[np.ndarray], tuple[list[np.ndarray], list[np.ndarray]]]
 
 
+class FramePrefetch:
+    """Frame i's (maps, detections) computed on one worker thread (``overlap``) or inline.
+
+    ``start(i)`` begins frame i unless it is already running; ``take(i)`` returns its result
+    (re-raising the worker's exception) and forgets it. One frame is held at a time."""
+
+    def __init__(self, frames: FrameFeed, overlap: bool) -> None:
+        self._frames = frames
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="eventad-cnn") if overlap else None
+        self._index: int | None = None
+        self._future: Future | None = None
+
+    def _compute(self, i: int):
+        return self._frames.image(self._frames.load(i))
+
+    def start(self, i: int) -> None:
+        if self._pool is None or self._index == i:
+            return
+        self._drop()
+        self._index, self._future = i, self._pool.submit(self._compute, i)
+
+    def take(self, i: int):
+        if self._index != i or self._future is None:
+            return self._compute(i)
+        fut, self._index, self._future = self._future, None, None
+        return fut.result()
+
+    def _drop(self) -> None:
+        if self._future is not None:
+            self._future.cancel()
+            with contextlib.suppress(Exception):  # a frame not taken: its error does not matter
+                self._future.result()
+        self._index, self._future = None, None
+
+    def close(self) -> None:
+        self._drop()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+
 @dataclass
 class RealtimeResult:
     """Rows (one per head evaluation and track), per-update records and counters."""
@@ -400,104 +452,117 @@ def run_realtime(
     def available() -> float:
         return source.t_start + (clock() - w0) * 1e6 * opts.speed
 
-    while k < bounds.size:
-        b = int(bounds[k])
-        lag = 0.0
-        pending_frame = None
-        if not opts.max_speed:
-            now = available()
-            if now < b:
-                sleep((b - now) / 1e6 / opts.speed)
+    prefetch = FramePrefetch(frames, opts.overlap_frames) if frames is not None else None
+    try:
+        while k < bounds.size:
+            b = int(bounds[k])
+            lag = 0.0
+            pending_frame = None
+            if not opts.max_speed:
                 now = available()
-            lag = max(0.0, now - b)
-            over = lag > lag_us
-            if opts.overload == "block" and over:
-                w0 += (lag - lag_us) / 1e6 / opts.speed  # the source was held
-                res.blocked_s += (lag - lag_us) / 1e6 / opts.speed
-                lag = lag_us
-            elif opts.overload == "subsample":
-                if over:
-                    sub = min(sub + 1, opts.max_subsample)
-                elif lag < lag_us / 4 and sub > 1:
-                    sub -= 1
-            if (
-                opts.overload == "drop-oldest"
-                and over
-                or (opts.overload == "subsample" and lag > 4 * lag_us)
-            ):
-                t_keep = int(now - lag_us)  # events at or before this time are dropped
-                skip = k
-                while skip + 1 < bounds.size and bounds[skip + 1] <= t_keep:
-                    skip += 1
-                skipped = bounds[k:skip]
-                fr = [frame_at[int(t)] for t in skipped if int(t) in frame_at]
-                if int(bounds[skip]) in frame_at:  # the newest frame is processed
-                    c["frames_skipped"] += len(fr)
-                elif fr:
-                    c["frames_skipped"] += len(fr) - 1
-                    pending_frame = fr[-1]
-                if head_step:
-                    c["ticks_skipped"] += int(np.count_nonzero(skipped % head_step == 0))
-                dropped = source.skip_until(min(t_keep, int(bounds[skip])))
-                c["dropped_lag"] += dropped
-                c["events_in"] += dropped
-                k = skip
-                b = int(bounds[k])
-        t_up0 = clock()
-        ev = source.read_until(b)
-        c["events_in"] += int(ev.shape[0])
-        if ev.shape[0] > opts.queue_events:
-            c["dropped_queue"] += int(ev.shape[0] - opts.queue_events)
-            ev = ev[-opts.queue_events :]
-        if sub > 1 and ev.shape[0]:
-            keep = (ev["x"] % sub == 0) & (ev["y"] % sub == 0)
-            c["dropped_subsample"] += int(ev.shape[0] - np.count_nonzero(keep))
-            ev = ev[keep]
-        room = opts.max_window_events - gnn.graph.num_live
-        if ev.shape[0] > room:
-            c["dropped_window"] += int(ev.shape[0] - max(room, 0))
-            ev = ev[: max(room, 0)]
-        step = opts.micro_batch_events or max(1, ev.shape[0])
-        chunks = [ev[i : i + step] for i in range(0, ev.shape[0], step)] or [ev]
-        inserted = macs_b = 0
-        for j, chunk in enumerate(chunks):  # by count: each chunk up to its last event's time
-            t_now = b if j == len(chunks) - 1 else int(chunk["t"][-1])
-            stats = gnn.update(chunk, t_now)
-            c["dropped_late"] += stats.dropped_late
-            inserted += stats.inserted
-            macs_b += stats.macs.total()
-        c["events_processed"] += inserted
-        fi = frame_at.get(b, pending_frame)
-        if frames is not None and fi is not None and fi > last_frame:
-            maps, _det = frames.image(frames.load(fi))
-            gnn.set_frame(maps)
-            ids, boxes = frames.boxes(fi)
-            tracks.observe(int(ftimes[fi]), np.asarray(ids, np.int64), boxes)
-            c["frames"] += 1
-            last_frame = fi
-            if head is not None:
-                _evaluate(res, gnn, head, tracks, b, fi, boxes, commit=True)
-                c["head_frame"] += 1
-        elif head is not None and head_step and b % head_step == 0 and last_frame >= 0:
-            ids, boxes = tracks.boxes_at(b)
-            if ids.size:
-                _evaluate(res, gnn, head, tracks, b, last_frame, boxes, commit=False)
-                c["head_inter"] += 1
-        t_up1 = clock()
-        end_lag = 0.0 if opts.max_speed else max(0.0, available() - b)
-        res.updates.append(
-            {
-                "t_us": b,
-                "events": inserted,
-                "latency_ms": (t_up1 - t_up0) * 1e3,
-                "lag_ms": max(lag, end_lag) / 1e3,
-                "macs": macs_b,
-                "subsample": sub,
-                "updates": len(chunks),
-            }
-        )
-        res.peak_state_bytes = max(res.peak_state_bytes, gnn.nbytes())
-        k += 1
+                if now < b:
+                    sleep((b - now) / 1e6 / opts.speed)
+                    now = available()
+                lag = max(0.0, now - b)
+                over = lag > lag_us
+                if opts.overload == "block" and over:
+                    w0 += (lag - lag_us) / 1e6 / opts.speed  # the source was held
+                    res.blocked_s += (lag - lag_us) / 1e6 / opts.speed
+                    lag = lag_us
+                elif opts.overload == "subsample":
+                    if over:
+                        sub = min(sub + 1, opts.max_subsample)
+                    elif lag < lag_us / 4 and sub > 1:
+                        sub -= 1
+                if (
+                    opts.overload == "drop-oldest"
+                    and over
+                    or (opts.overload == "subsample" and lag > 4 * lag_us)
+                ):
+                    t_keep = int(now - lag_us)  # events at or before this time are dropped
+                    skip = k
+                    while skip + 1 < bounds.size and bounds[skip + 1] <= t_keep:
+                        skip += 1
+                    skipped = bounds[k:skip]
+                    fr = [frame_at[int(t)] for t in skipped if int(t) in frame_at]
+                    if int(bounds[skip]) in frame_at:  # the newest frame is processed
+                        c["frames_skipped"] += len(fr)
+                    elif fr:
+                        c["frames_skipped"] += len(fr) - 1
+                        pending_frame = fr[-1]
+                    if head_step:
+                        c["ticks_skipped"] += int(np.count_nonzero(skipped % head_step == 0))
+                    dropped = source.skip_until(min(t_keep, int(bounds[skip])))
+                    c["dropped_lag"] += dropped
+                    c["events_in"] += dropped
+                    k = skip
+                    b = int(bounds[k])
+            t_up0 = clock()
+            frame_wait = 0.0
+            fi = frame_at.get(b, pending_frame)
+            if frames is not None and fi is not None and fi > last_frame:
+                prefetch.start(fi)  # runs beside this boundary's update (module docstring)
+            ev = source.read_until(b)
+            c["events_in"] += int(ev.shape[0])
+            if ev.shape[0] > opts.queue_events:
+                c["dropped_queue"] += int(ev.shape[0] - opts.queue_events)
+                ev = ev[-opts.queue_events :]
+            if sub > 1 and ev.shape[0]:
+                keep = (ev["x"] % sub == 0) & (ev["y"] % sub == 0)
+                c["dropped_subsample"] += int(ev.shape[0] - np.count_nonzero(keep))
+                ev = ev[keep]
+            room = opts.max_window_events - gnn.graph.num_live
+            if ev.shape[0] > room:
+                c["dropped_window"] += int(ev.shape[0] - max(room, 0))
+                ev = ev[: max(room, 0)]
+            step = opts.micro_batch_events or max(1, ev.shape[0])
+            chunks = [ev[i : i + step] for i in range(0, ev.shape[0], step)] or [ev]
+            inserted = macs_b = 0
+            for j, chunk in enumerate(chunks):  # by count: each chunk up to its last event's time
+                t_now = b if j == len(chunks) - 1 else int(chunk["t"][-1])
+                stats = gnn.update(chunk, t_now)
+                c["dropped_late"] += stats.dropped_late
+                inserted += stats.inserted
+                macs_b += stats.macs.total()
+            c["events_processed"] += inserted
+            if frames is not None and fi is not None and fi > last_frame:
+                t_w = clock()
+                maps, _det = prefetch.take(fi)
+                frame_wait = clock() - t_w
+                if opts.max_speed and fi + 1 < ftimes.size:
+                    prefetch.start(fi + 1)  # a replay: the next frame is already there
+                gnn.set_frame(maps)
+                ids, boxes = frames.boxes(fi)
+                tracks.observe(int(ftimes[fi]), np.asarray(ids, np.int64), boxes)
+                c["frames"] += 1
+                last_frame = fi
+                if head is not None:
+                    _evaluate(res, gnn, head, tracks, b, fi, boxes, commit=True)
+                    c["head_frame"] += 1
+            elif head is not None and head_step and b % head_step == 0 and last_frame >= 0:
+                ids, boxes = tracks.boxes_at(b)
+                if ids.size:
+                    _evaluate(res, gnn, head, tracks, b, last_frame, boxes, commit=False)
+                    c["head_inter"] += 1
+            t_up1 = clock()
+            end_lag = 0.0 if opts.max_speed else max(0.0, available() - b)
+            res.updates.append(
+                {
+                    "t_us": b,
+                    "events": inserted,
+                    "latency_ms": (t_up1 - t_up0) * 1e3,
+                    "lag_ms": max(lag, end_lag) / 1e3,
+                    "macs": macs_b,
+                    "subsample": sub,
+                    "updates": len(chunks),
+                    "frame_wait_ms": frame_wait * 1e3,
+                }
+            )
+            res.peak_state_bytes = max(res.peak_state_bytes, gnn.nbytes())
+            k += 1
+    finally:
+        if prefetch is not None:
+            prefetch.close()
     res.wall_s = clock() - wall_start
     res.macs = gnn.macs.total() - macs0
     return res

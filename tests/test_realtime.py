@@ -283,3 +283,85 @@ def test_micro_batches_by_count_reach_the_same_state(backend, model):
     bound = 2 * (8 * EPS32 + weights_rtol(model.graph) * float(np.abs(ref).max()))
     assert max_abs_error(states[1].feats, ref) <= bound
     np.testing.assert_array_equal(states[1].pos, states[0].pos)
+
+
+def _clip_run(clip, backend, cfg, opts, image=None):
+    """run_realtime over a clip as run_clip_async builds it; ``image`` replaces the CNN call."""
+    from eventad.runtime.realtime import HeadRunner, clip_feed, stream_span
+
+    feed = clip_feed(clip, backend, cfg)
+    if image is not None:
+        feed.image = image
+    a = cfg.anomaly
+    head = HeadRunner(
+        backend.head,
+        a.event_layers,
+        a.event_hidden,
+        a.box_hidden,
+        a.nearest_nodes,
+        cfg.sensor.width,
+        cfg.sensor.height,
+        a.max_objects,
+        "prob",
+    )
+    t0, t1 = stream_span(clip.events["t"], clip.frame_times_us)
+    gnn = IncrementalGNN(backend.gnn, cfg.graph.window_us)
+    return run_realtime(ArraySource(clip.events, t0, t1), gnn, opts, frames=feed, head=head)
+
+
+@pytest.mark.parametrize("max_speed", [True, False])
+def test_frame_overlap_gives_the_serial_results_bit_for_bit(backend, cfg, max_speed):
+    """The CNN runs on a worker thread beside the updates, yet the maps become current at the
+    frame's boundary: every row (scores, boxes) equals the serial loop's exactly."""
+    import threading
+
+    clip = synthetic_clip(n_frames=4)
+    runs = {}
+    for overlap in (False, True):
+        seen: list[tuple[str, int]] = []
+
+        def image(x, _seen=seen):
+            _seen.append((threading.current_thread().name, int(x.size)))
+            return backend.image(x)
+
+        opts = RealtimeOptions(
+            head_rate_ms=10.0,
+            max_speed=max_speed,
+            speed=50.0,  # paced: 50x real time, no overload within these limits
+            max_lag_ms=1e6,
+            overlap_frames=overlap,
+        )
+        res = _clip_run(clip, backend, cfg, opts, image=image)
+        assert res.summary()["events_dropped"] == 0 and res.counters["frames"] == 4
+        names = {n for n, _ in seen}
+        assert len(seen) == 4  # each frame's CNN once (no frame computed twice)
+        if overlap:
+            assert all(n.startswith("eventad-cnn") for n in names)
+        else:
+            assert names == {threading.current_thread().name}
+        runs[overlap] = res
+    a, b = runs[False].rows, runs[True].rows
+    assert len(a) == len(b) > 0 and {r["kind"] for r in a} == {"frame", "inter"}
+    for ra, rb in zip(a, b, strict=True):
+        assert ra["score"] == rb["score"] and ra["box"] == rb["box"]
+        assert (ra["t_us"], ra["track_id"], ra["kind"]) == (rb["t_us"], rb["track_id"], rb["kind"])
+    assert all("frame_wait_ms" in u for u in runs[True].updates)
+
+
+def test_frame_overlap_raises_the_workers_error(backend, cfg):
+    import threading
+
+    clip = synthetic_clip(n_frames=3)
+    calls = []
+
+    def image(x):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("cnn failed on frame 1")
+        return backend.image(x)
+
+    before = {t.name for t in threading.enumerate()}
+    with pytest.raises(RuntimeError, match="cnn failed on frame 1"):
+        _clip_run(clip, backend, cfg, RealtimeOptions(head_rate_ms=None), image=image)
+    workers = {t.name for t in threading.enumerate() if t.name.startswith("eventad-cnn")}
+    assert not workers - before  # the worker thread was shut down
