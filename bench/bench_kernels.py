@@ -7,10 +7,13 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
 * per layer shape of tiny and paper (runtime/configs/*.toml ``layer_io``; stage 0 is the LUT
   layer, in-degree 16 = 15 neighbours + the root term as an edge, as the async runtime feeds
   `csr_messages`; pooled stages in-degree 5, their offset cache 256 entries): nominal GMAC/s
-  (edges x C_in x C_out / s, skipped zeros counted) of the old kernel (a copy of the pre-issue-13
-  loop, kept here only), the new `kernels.csr_messages` at 1 and 2 threads, and a thread pool
-  of 2 over the serial nogil kernel (the alternative to ``prange``); fraction of the host's peak
-  (`eventad.commands.bench_async.host_peak_gmacs`, dense float32 BLAS on every core);
+  (edges x C_in x C_out / s, skipped zeros counted) of the old kernel (a copy of the numba-loop
+  kernel before the register tiles, heap accumulator, kept here only, with the same serial /
+  prange dispatch) and the new `kernels.csr_messages`, each at 1 and 2 threads; fraction of the
+  host's peak (`eventad.commands.bench_async.host_peak_gmacs`, dense float32 BLAS on every
+  core); whether 1 and 2 threads gave the same bits (old and new each);
+* basis: `basis_messages_serial` (mode "kernel") old loop vs new tiles, C_out 16/32/64, float32
+  and int32 z (nominal GMAC/s, edges x 4 x C_out / s);
 * launch: serial vs ``prange`` for small row counts (where `kernels.PARALLEL_MIN_MACS` sits);
 * with ``--bundle``/``--clip``: `GraphNetwork.run` wall on the 1 s window at the clip's
   midpoint, old graph code (a copy of the old spline conv, patched in) and new at 1/2 threads;
@@ -25,7 +28,6 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
@@ -34,28 +36,125 @@ import numpy as np
 from eventad.runtime import kernels, threads
 from eventad.runtime.atomic import atomic_path
 
+# The kernel of the commit before the register tiles (runtime/kernels.py `_row`, its serial and
+# prange builds and their dispatch), kept here only as the "old" column of the ratio.
+OLD_FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def old_csr_messages(feats, src, widx, ptr, table, out):  # pragma: no cover - compiled
-    """The pre-issue-13 kernel (copy of its loop, for the old/new ratio only)."""
+
+@numba.njit(inline="always", fastmath=OLD_FASTMATH)
+def _old_row(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compiled
+    """Row i, heap scratch acc [2, C_out]: two partials (even / odd c) if C_out <= 16."""
     c_in = feats.shape[1]
     c_out = out.shape[1]
+    for o in range(c_out):
+        acc[0, o] = 0.0
+        acc[1, o] = 0.0
+    if c_out <= 16:
+        c2 = c_in - c_in % 2
+        for e in range(ptr[i], ptr[i + 1]):
+            s = src[e]
+            w = widx[e]
+            for c in range(0, c2, 2):
+                v0 = feats[s, c]
+                v1 = feats[s, c + 1]
+                for o in range(c_out):
+                    acc[0, o] += v0 * table[w, c, o]
+                    acc[1, o] += v1 * table[w, c + 1, o]
+            if c2 < c_in:
+                v0 = feats[s, c2]
+                for o in range(c_out):
+                    acc[0, o] += v0 * table[w, c2, o]
+        for o in range(c_out):
+            out[i, o] += acc[0, o] + acc[1, o]
+    else:
+        for e in range(ptr[i], ptr[i + 1]):
+            s = src[e]
+            w = widx[e]
+            for c in range(c_in):
+                v = feats[s, c]
+                if v != 0.0:
+                    for o in range(c_out):
+                        acc[0, o] += v * table[w, c, o]
+        for o in range(c_out):
+            out[i, o] += acc[0, o]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=OLD_FASTMATH)
+def old_serial(feats, src, widx, ptr, table, out, lo, hi):  # pragma: no cover - compiled
+    acc = np.zeros((2, out.shape[1]), np.float32)
+    for i in range(lo, hi):
+        _old_row(feats, src, widx, ptr, table, out, acc, i)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=OLD_FASTMATH, parallel=True)
+def old_parallel(feats, src, widx, ptr, table, out, bounds):  # pragma: no cover - compiled
+    for k in numba.prange(bounds.shape[0] - 1):
+        acc = np.zeros((2, out.shape[1]), np.float32)
+        for i in range(bounds[k], bounds[k + 1]):
+            _old_row(feats, src, widx, ptr, table, out, acc, i)
+
+
+def old_csr_messages(feats, src, widx, ptr, table, out) -> None:
+    """The old kernel with the same serial / prange dispatch as `kernels.csr_messages`."""
     n = ptr.shape[0] - 1
-    n_chunks = min(n, 64)
-    for ch in range(n_chunks):
-        acc = np.zeros(c_out, np.float32)
-        for i in range(ch * n // n_chunks, (ch + 1) * n // n_chunks):
-            acc[:] = 0.0
-            for e in range(ptr[i], ptr[i + 1]):
-                s = src[e]
-                w = widx[e]
-                for c in range(c_in):
-                    v = feats[s, c]
-                    if v != 0.0:
-                        for o in range(c_out):
-                            acc[o] += v * table[w, c, o]
-            for o in range(c_out):
-                out[i, o] += acc[o]
+    bounds = kernels.parallel_chunks(ptr, feats.shape[1] * out.shape[1])
+    if bounds is None:
+        old_serial(feats, src, widx, ptr, table, out, 0, n)
+    else:
+        old_parallel(feats, src, widx, ptr, table, out, bounds)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=OLD_FASTMATH)
+def old_basis_serial(z, src, index, weight, ptr, kk, out, lo, hi):  # pragma: no cover - compiled
+    """The old `basis_messages` row loop (heap accumulator, one sum in (edge, basis) order)."""
+    acc = np.zeros(out.shape[1], np.float32)
+    c_out = out.shape[1]
+    for i in range(lo, hi):
+        for o in range(c_out):
+            acc[o] = 0.0
+        for e in range(ptr[i], ptr[i + 1]):
+            base = src[e] * kk
+            for j in range(index.shape[1]):
+                w = weight[e, j]
+                if w != 0.0:
+                    row = base + index[e, j]
+                    for o in range(c_out):
+                        acc[o] += w * np.float32(z[row, o])
+        for o in range(c_out):
+            out[i, o] += acc[o]
+
+
+def bench_basis(repeats: int, rows: int) -> list[dict]:
+    """Mode "kernel" messages, serial, old loop vs new tiles: C_out 16/32/64, in-degree 5,
+    kk = 25, 4 basis terms (30 % of edges with 2 zero weights), float32 and int32 z."""
+    res = []
+    rng = np.random.default_rng(1)
+    n_src, kk, deg = 4000, 25, 5
+    e = rows * deg
+    src = np.sort(rng.integers(0, n_src, e))
+    ptr = np.arange(0, e + 1, deg, dtype=np.int64)
+    index = rng.integers(0, kk, (e, 4))
+    weight = rng.uniform(0, 1, (e, 4)).astype(np.float32)
+    weight[rng.random(e) < 0.3, 2:] = 0.0
+    for c_out in (16, 32, 64):
+        for zt in ("float32", "int32"):
+            if zt == "float32":
+                z = rng.standard_normal((n_src * kk, c_out)).astype(np.float32)
+            else:
+                z = rng.integers(-(2**20), 2**20, (n_src * kk, c_out)).astype(np.int32)
+            out = np.zeros((rows, c_out), np.float32)
+            args = (z, src, index, weight, ptr, np.int64(kk), out, 0, rows)
+            best = _best(
+                {
+                    "old_1": lambda a=args: old_basis_serial(*a),
+                    "new_1": lambda a=args: kernels.basis_messages_serial(*a),
+                },
+                repeats,
+            )
+            macs = e * 4 * c_out
+            gm = {key: macs / v / 1e9 for key, v in best.items()}
+            res.append({"c_out": c_out, "z": zt, "edges": e, "gmacs": gm})
+    return res
 
 
 @numba.njit(cache=True, nogil=True)
@@ -127,31 +226,31 @@ def _with_threads(n: int, fn):
     return run
 
 
-def bench_shape(s: dict, repeats: int, rows: int, pool: ThreadPoolExecutor) -> dict:
+def bench_shape(s: dict, repeats: int, rows: int) -> dict:
     feats, src, widx, ptr, table = _data(rows, s["c_in"], s["c_out"], s["entries"], s["degree"])
     out = np.zeros((rows, s["c_out"]), np.float32)
-    bounds2 = kernels.row_chunks(ptr, 2)
-
-    def pooled():
-        list(
-            pool.map(
-                lambda k: kernels.csr_messages_serial(
-                    feats, src, widx, ptr, table, out, bounds2[k], bounds2[k + 1]
-                ),
-                range(2),
-            )
+    fns = {}
+    for n in (1, 2):
+        fns[f"old_{n}"] = _with_threads(
+            n, lambda: old_csr_messages(feats, src, widx, ptr, table, out)
         )
-
-    fns = {
-        "old": lambda: old_csr_messages(feats, src, widx, ptr, table, out),
-        "new_1": _with_threads(1, lambda: kernels.csr_messages(feats, src, widx, ptr, table, out)),
-        "new_2": _with_threads(2, lambda: kernels.csr_messages(feats, src, widx, ptr, table, out)),
-        "pool_2": pooled,
-    }
+        fns[f"new_{n}"] = _with_threads(
+            n, lambda: kernels.csr_messages(feats, src, widx, ptr, table, out)
+        )
+    once = {}
+    for k, f in fns.items():  # same bits across thread counts, old and new each
+        out[...] = 0.0
+        f()
+        once[k] = out.copy()
+    same = np.array_equal(once["new_1"], once["new_2"]) and np.array_equal(
+        once["old_1"], once["old_2"]
+    )
+    rel = float(np.abs(once["new_1"] - once["old_1"]).max() / np.abs(once["old_1"]).max())
     best = _best(fns, repeats)
     macs = src.size * s["c_in"] * s["c_out"]
     return {**s, "rows": rows, "edges": int(src.size), "macs": int(macs),
-            "gmacs": {k: macs / v / 1e9 for k, v in best.items()}}  # fmt: skip
+            "gmacs": {k: macs / v / 1e9 for k, v in best.items()},
+            "identical_1_vs_2_threads": bool(same), "max_rel_diff_new_vs_old": rel}  # fmt: skip
 
 
 def _launch_row(rows: int, repeats: int) -> dict:
@@ -273,15 +372,20 @@ def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
 def table(r: dict) -> str:
     peak = r["host_peak_gmacs"]
     lines = [f"host peak {peak:.1f} GMAC/s (dense fp32, all cores); load {r['load_average']}",
-             f"{'layer':24} {'Cin':>4} {'Cout':>4} {'old':>6} {'new1':>6} {'new2':>6} "
-             f"{'pool2':>6}  new2/peak  new1/old  new2/new1"]  # fmt: skip
+             f"{'layer':24} {'Cin':>4} {'Cout':>4} {'old1':>6} {'old2':>6} {'new1':>6} "
+             f"{'new2':>6}  old2/peak  new2/peak  new1/old1  new2/old2  same"]  # fmt: skip
     for s in r["shapes"]:
         g = s["gmacs"]
         lines.append(
-            f"{s['layer']:24} {s['c_in']:4d} {s['c_out']:4d} {g['old']:6.2f} {g['new_1']:6.2f} "
-            f"{g['new_2']:6.2f} {g['pool_2']:6.2f}  {g['new_2'] / peak:8.1%}  "
-            f"{g['new_1'] / g['old']:7.2f}  {g['new_2'] / g['new_1']:8.2f}"
+            f"{s['layer']:24} {s['c_in']:4d} {s['c_out']:4d} {g['old_1']:6.2f} {g['old_2']:6.2f} "
+            f"{g['new_1']:6.2f} {g['new_2']:6.2f}  {g['old_2'] / peak:8.1%}  "
+            f"{g['new_2'] / peak:8.1%}  {g['new_1'] / g['old_1']:9.2f}  "
+            f"{g['new_2'] / g['old_2']:9.2f}  {s['identical_1_vs_2_threads']}"
         )
+    for b in r.get("basis", []):
+        g = b["gmacs"]
+        lines.append(f"basis C_out {b['c_out']:3d} z {b['z']:7}: old(1) {g['old_1']:6.2f}, "
+                     f"new(1) {g['new_1']:6.2f} GMAC/s, new/old {g['new_1'] / g['old_1']:.2f}")  # fmt: skip
     for row in r["launch"]:
         lines.append(f"launch rows {row['rows']:5d} macs {row['macs']:9d}: serial "
                      f"{row['us']['serial']:8.1f} us, prange(2) {row['us']['prange']:8.1f} us")  # fmt: skip
@@ -312,7 +416,6 @@ def main(argv: list[str] | None = None) -> int:
     r: dict = {"load_average": [round(v, 2) for v in os.getloadavg()],
                "cpu_count": os.cpu_count(), "max_threads": threads.max_threads(),
                "threading_layer": None, "host_peak_gmacs": host_peak_gmacs()}  # fmt: skip
-    pool = ThreadPoolExecutor(2)
     tiny = layer_shapes("tiny")
     have = {(s["c_in"], s["c_out"], s["entries"], s["degree"]) for s in tiny}
     paper = [s for s in layer_shapes("paper")
@@ -321,11 +424,12 @@ def main(argv: list[str] | None = None) -> int:
     r["shapes"] = []
     for s in shapes:
         rows = (20_000 if args.quick else 100_000) if s["degree"] == 16 else 20_000
-        r["shapes"].append(bench_shape(s, args.repeats, rows, pool))
+        r["shapes"].append(bench_shape(s, args.repeats, rows))
         print(r["shapes"][-1]["layer"], {k: round(v, 2) for k, v in r["shapes"][-1]["gmacs"].items()},
               file=sys.stderr, flush=True)  # fmt: skip
     r["threading_layer"] = numba.threading_layer()
     r["launch"] = bench_launch(args.repeats)
+    r["basis"] = bench_basis(args.repeats, 5_000 if args.quick else 20_000)
     if args.bundle:
         r["batch"] = bench_batch(args.bundle, args.clip, max(2, args.repeats // 2))
     r["load_average_end"] = [round(v, 2) for v in os.getloadavg()]

@@ -7,37 +7,176 @@ are bitwise identical for any thread count (runtime/threads.py sets the count).
 ``csr_messages`` (float32):  out[i] += sum_e feats[src[e]] @ table[widx[e]]   [C_in] @ [C_in, C_out]
 ``basis_messages`` (mode "kernel"):  out[i] += sum_e sum_j weight[e, j] z[src[e] kk + index[e, j]]
 
-Summation order of ``csr_messages`` (per output element o, float32, FMA contraction allowed but
-no reassociation, so the order is the source's):
-* C_out <= ``NARROW_COUT``: two partial sums a_0 (even channels c) and a_1 (odd c) over the
-  row's edges in order, out[i, o] += a_0 + a_1. Two independent chains hide the FMA latency
-  that bounds one chain when C_out is one or two vectors wide; zero inputs are not skipped (an
-  unpredictable branch per channel costs more than the FMAs it saves at this width).
-* wider: one partial sum over (edge, channel) in order, zero inputs skipped (exact: 0 x w = 0
-  adds nothing, weights finite).
+Summation order of ``csr_messages`` (per output element o, float32, fixed by the code, never by
+the thread count or the serial / parallel build):
+* C_out a multiple of 16 (every layer of tiny and paper): output tiles of W channels (W = 64 if
+  64 | C_out, else 32 if 32 | C_out, else 16), one pass over the row's edges per tile, with K
+  partial sums (K = 2 for W = 64, else 4): a_k = sum over the edges in order, and within an
+  edge over the channels c = k, k + K, ... ascending, each term one fused multiply-add
+  (llvm.fma, single rounding); then out[i, o] += a_0 + a_1 (K = 2) or
+  out[i, o] += (a_0 + a_1) + (a_2 + a_3) (K = 4). W = 64 skips zero inputs (exact: 0 x w
+  adds nothing, weights finite; its 4-line LUT slice is worth the branch), W = 16, 32 do not
+  (the unpredictable branch costs more than the 1-2 lines it saves; ``TILES``). The tile is
+  LLVM IR written here (`_tile_codegen`): <16 x float> accumulators in registers, one vector
+  load of the LUT row slice per term, the feature broadcast. Numba's own loop kept the
+  accumulator in memory (a load and a store around every FMA); stage 0 runs 2.4-3.5x faster
+  with the tile in bench/bench_kernels.py, 2.2-2.7x inside the async run (docs/threads.md).
+* other C_out (generic numba loop, `_row_generic`): C_out <= ``NARROW_COUT``: two partial sums a_0
+  (even c) and a_1 (odd c), out[i, o] += a_0 + a_1, zero inputs not skipped; wider: one partial
+  sum over (edge, channel) in order, zero inputs skipped (exact: 0 x w = 0 adds nothing). FMA
+  contraction allowed, no reassociation.
+
+Summation order of ``basis_messages`` (per output element): with 4 basis terms per edge and
+C_out a multiple of 16, tiles of W = 64 / 32 / 16 channels (the largest dividing C_out) with 4
+partial sums: a_j = sum over the edges in order of weight[e, j] z[src[e] kk + index[e, j]]
+(llvm.fma; int32 z converted to float32 first; zero weights skipped, exact), out[i, o] +=
+(a_0 + a_1) + (a_2 + a_3). Otherwise one sum in (edge, basis) order, zero weights skipped.
 
 Dispatch: work = edges x C_in x C_out multiply-adds; below ``PARALLEL_MIN_MACS`` (measured:
 bench/bench_kernels.py, "launch" row) or with one thread the serial kernel runs, else the
-``prange`` kernel over row chunks of equal edge counts. Both inline the same row function.
+``prange`` kernel over row chunks of equal edge counts. Both call the same row code.
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from eventad.runtime import threads
 
 # Not "reassoc": the compiler may not reorder a sum, so serial and parallel builds of the same
 # row function give the same bits. "contract" lets a * b + c become one FMA.
 FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
-NARROW_COUT = 16  # C_out at or below: two accumulators, no zero skip
+NARROW_COUT = 16  # generic loop, C_out at or below: two accumulators, no zero skip
 PARALLEL_MIN_MACS = 1 << 24  # below: the serial kernel (~2-4 ms of work; docs/threads.md)
+LANES = 16  # float32 lanes of one vector accumulator (<16 x float>: one zmm or two ymm)
+# (tile width W = output channels per pass over a row's edges, partial sums K, zero inputs
+# skipped); K x W / 16 vector accumulators (8 zmm at most) stay in registers; measured choice
+# (bench/bench_kernels.py; docs/threads.md)
+TILES = ((64, 2, True), (32, 4, False), (16, 4, False))
+
+
+def _tile_codegen(width: int, k_sums: int, skip_zeros: bool):
+    """LLVM IR of one (row, tile) of `csr_messages`: explicit <16 x float> FMAs, stack accumulators.
+
+    acc[k][j] (k < k_sums partial sums, j < width / 16 vectors) live in allocas that mem2reg
+    turns into registers; channel c goes to partial c mod k_sums; out[i, t0:t0 + width] +=
+    the partials summed pairwise (0+1)+(2+3). Vector loads are unaligned (align 4). With
+    skip_zeros a zero feature skips its term (a branch; pays where the LUT slice is 4+ lines).
+    """
+    nv = width // LANES
+
+    def codegen(context, builder, sig, args):  # pragma: no cover - runs at compile time
+        fa, sa, wa, pa, ta, oa = (
+            context.make_array(t)(context, builder, v) for t, v in zip(sig.args[:6], args[:6])
+        )
+        i, t0 = args[6], args[7]
+        f32, i64, i32 = ir.FloatType(), ir.IntType(64), ir.IntType(32)
+        vty = ir.VectorType(f32, LANES)
+        fma = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(vty, [vty] * 3), "llvm.fma.v16f32"
+        )
+        undef = ir.Constant(vty, ir.Undefined)
+        splat = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+        zero = ir.Constant(vty, [0.0] * LANES)
+        acc = [[cgutils.alloca_once_value(builder, zero) for _ in range(nv)] for _ in range(k_sums)]
+        c_in = builder.extract_value(fa.shape, 1)
+        c_out = builder.extract_value(oa.shape, 1)
+
+        def const(v):
+            return ir.Constant(i64, v)
+
+        def load_int(arr, idx):
+            v = builder.load(builder.gep(arr.data, [idx], inbounds=True))
+            return builder.sext(v, i64) if v.type.width < 64 else v
+
+        def vec_ptr(base, off):
+            return builder.bitcast(builder.gep(base, [off], inbounds=True), vty.as_pointer())
+
+        def term(fp, tp, c, k):  # acc[k] = fma(feats[s, c], table[w, c, t0:t0 + width], acc[k])
+            v = builder.load(builder.gep(fp, [c], inbounds=True))
+            vb = builder.shuffle_vector(builder.insert_element(undef, v, ir.Constant(i32, 0)),
+                                        undef, splat)  # fmt: skip
+
+            def fmas():
+                base = builder.mul(c, c_out)
+                for j in range(nv):
+                    row = builder.load(vec_ptr(tp, builder.add(base, const(LANES * j))), align=4)
+                    builder.store(builder.call(fma, [vb, row, builder.load(acc[k][j])]), acc[k][j])
+
+            if skip_zeros:
+                with builder.if_then(builder.fcmp_ordered("!=", v, ir.Constant(f32, 0.0))):
+                    fmas()
+            else:
+                fmas()
+
+        lo = load_int(pa, i)
+        hi = load_int(pa, builder.add(i, const(1)))
+        n_full = builder.udiv(c_in, const(k_sums))
+        c_tail = builder.mul(n_full, const(k_sums))
+        with cgutils.for_range_slice(builder, lo, hi, const(1), inc=True) as (e, _):
+            s = load_int(sa, e)
+            w = load_int(wa, e)
+            fp = builder.gep(fa.data, [builder.mul(s, c_in)], inbounds=True)
+            tp = builder.gep(
+                ta.data, [builder.add(builder.mul(builder.mul(w, c_in), c_out), t0)], inbounds=True
+            )
+            with cgutils.for_range(builder, n_full) as loop:
+                c = builder.mul(loop.index, const(k_sums))
+                for k in range(k_sums):
+                    term(fp, tp, builder.add(c, const(k)), k)
+            for k in range(k_sums - 1):  # channels c_tail .. c_in - 1 (fewer than k_sums)
+                c = builder.add(c_tail, const(k))
+                with builder.if_then(builder.icmp_signed("<", c, c_in)):
+                    term(fp, tp, c, k)
+        for j in range(nv):
+            vals = [builder.load(a[j]) for a in acc]
+            while len(vals) > 1:
+                vals = [builder.fadd(vals[q], vals[q + 1]) for q in range(0, len(vals), 2)]
+            op = vec_ptr(
+                oa.data, builder.add(builder.mul(i, c_out), builder.add(t0, const(LANES * j)))
+            )
+            builder.store(builder.fadd(builder.load(op, align=4), vals[0]), op, align=4)
+        return context.get_dummy_value()
+
+    return codegen
+
+
+def _tile_intrinsic(width: int, k_sums: int, skip_zeros: bool):
+    """Numba intrinsic (feats, src, widx, ptr, table, out, i, t0) -> None for one tile width."""
+
+    def typer(typingctx, feats, src, widx, ptr, table, out, i, t0):
+        f32 = (feats, table, out)
+        if not all(isinstance(a, types.Array) and a.layout == "C" for a in (*f32, src, widx, ptr)):
+            return None
+        if any(a.dtype != types.float32 for a in f32) or (feats.ndim, table.ndim, out.ndim) != (
+            2,
+            3,
+            2,
+        ):
+            return None
+        if (
+            not all(isinstance(a.dtype, types.Integer) for a in (src, widx))
+            or ptr.dtype != types.int64
+        ):
+            return None
+        sig = types.void(feats, src, widx, ptr, table, out, types.int64, types.int64)
+        return sig, _tile_codegen(width, k_sums, skip_zeros)
+
+    typer.__name__ = f"_tile{width}"
+    return intrinsic(typer)
+
+
+_tile64, _tile32, _tile16 = (_tile_intrinsic(*t) for t in TILES)
 
 
 @numba.njit(inline="always", fastmath=FASTMATH)
-def _row(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compiled
-    """Row i of `csr_messages` (acc: float32 [2, C_out] scratch)."""
+def _row_generic(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compiled
+    """Row i of `csr_messages` for C_out not a multiple of 16 (acc: float32 [2, C_out] scratch)."""
     c_in = feats.shape[1]
     c_out = out.shape[1]
     for o in range(c_out):
@@ -71,6 +210,23 @@ def _row(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compi
                         acc[0, o] += v * table[w, c, o]
         for o in range(c_out):
             out[i, o] += acc[0, o]
+
+
+@numba.njit(inline="always", fastmath=FASTMATH)
+def _row(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compiled
+    """Row i of `csr_messages`: the register tiles where 16 | C_out, else the generic loop."""
+    c_out = out.shape[1]
+    if c_out % 64 == 0:
+        for t0 in range(0, c_out, 64):
+            _tile64(feats, src, widx, ptr, table, out, i, t0)
+    elif c_out % 32 == 0:
+        for t0 in range(0, c_out, 32):
+            _tile32(feats, src, widx, ptr, table, out, i, t0)
+    elif c_out % 16 == 0:
+        for t0 in range(0, c_out, 16):
+            _tile16(feats, src, widx, ptr, table, out, i, t0)
+    else:
+        _row_generic(feats, src, widx, ptr, table, out, acc, i)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=FASTMATH)
@@ -116,22 +272,130 @@ def parallel_chunks(ptr: np.ndarray, macs_per_edge: int) -> np.ndarray | None:
 def csr_messages(feats, src, widx, ptr, table, out) -> None:
     """out[i] += sum over e in [ptr[i], ptr[i+1]) of feats[src[e]] @ table[widx[e]] (float32).
 
-    feats float32 [N_src, C_in] C-contiguous; src, widx int [E]; ptr int64 [N + 1]; table
-    float32 [T, C_in, C_out]; out float32 [N, C_out] (accumulated into). Parallel over rows
-    when the work is large enough (module docstring); same bits for any thread count.
+    feats float32 [N_src, C_in]; src, widx int [E]; ptr int64 [N + 1]; table float32
+    [T, C_in, C_out]; out float32 [N, C_out] (accumulated into). The compiled kernels take
+    C-contiguous arrays (the register tiles load whole rows); others are copied here. Parallel
+    over rows when the work is large enough (module docstring); same bits for any thread count.
     """
     n = ptr.shape[0] - 1
     if n <= 0:
         return
+    feats = np.ascontiguousarray(feats, np.float32)
+    table = np.ascontiguousarray(table, np.float32)
+    src, widx = np.ascontiguousarray(src), np.ascontiguousarray(widx)
+    ptr = np.ascontiguousarray(ptr, np.int64)
+    dst = np.ascontiguousarray(out, np.float32)  # out itself where it is already
     bounds = parallel_chunks(ptr, feats.shape[1] * out.shape[1])
     if bounds is None:
-        csr_messages_serial(feats, src, widx, ptr, table, out, 0, n)
+        csr_messages_serial(feats, src, widx, ptr, table, dst, 0, n)
     else:
-        csr_messages_parallel(feats, src, widx, ptr, table, out, bounds)
+        csr_messages_parallel(feats, src, widx, ptr, table, dst, bounds)
+    if dst is not out:
+        out[...] = dst
+
+
+BASIS_WIDTHS = (64, 32, 16)  # `basis_messages` tile widths (C_out multiple), 4 partials each
+
+
+def _basis_codegen(width: int):
+    """LLVM IR of one (row, tile) of `basis_messages` with 4 basis terms per edge.
+
+    Partial sum j (< 4) takes basis term j of every edge in edge order (fma of the weight
+    broadcast and the z row slice, z int32 converted to float32 first); zero weights skip
+    their term; out[i, t0:t0 + width] += (a_0 + a_1) + (a_2 + a_3). Registers as in
+    `_tile_codegen`.
+    """
+    nv = width // LANES
+
+    def codegen(context, builder, sig, args):  # pragma: no cover - runs at compile time
+        za, sa, xa, wa, pa, oa = (
+            context.make_array(t)(context, builder, v) for t, v in zip(sig.args[:6], args[:6])
+        )
+        kk, i, t0 = args[6], args[7], args[8]
+        z_int = isinstance(sig.args[0].dtype, types.Integer)
+        f32, i64, i32 = ir.FloatType(), ir.IntType(64), ir.IntType(32)
+        vty = ir.VectorType(f32, LANES)
+        zty = ir.VectorType(i32, LANES) if z_int else vty
+        fma = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(vty, [vty] * 3), "llvm.fma.v16f32"
+        )
+        undef = ir.Constant(vty, ir.Undefined)
+        splat = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+        zero = ir.Constant(vty, [0.0] * LANES)
+        acc = [[cgutils.alloca_once_value(builder, zero) for _ in range(nv)] for _ in range(4)]
+        c_out = builder.extract_value(oa.shape, 1)
+        n_basis = builder.extract_value(xa.shape, 1)
+
+        def const(v):
+            return ir.Constant(i64, v)
+
+        def load_int(ptr, idx):
+            v = builder.load(builder.gep(ptr, [idx], inbounds=True))
+            return builder.sext(v, i64) if v.type.width < 64 else v
+
+        lo = load_int(pa.data, i)
+        hi = load_int(pa.data, builder.add(i, const(1)))
+        with cgutils.for_range_slice(builder, lo, hi, const(1), inc=True) as (e, _):
+            base = builder.mul(load_int(sa.data, e), kk)
+            first = builder.mul(e, n_basis)
+            for j in range(4):
+                q = builder.add(first, const(j))
+                w = builder.load(builder.gep(wa.data, [q], inbounds=True))
+                with builder.if_then(builder.fcmp_ordered("!=", w, ir.Constant(f32, 0.0))):
+                    row = builder.add(base, load_int(xa.data, q))
+                    zp = builder.gep(za.data, [builder.add(builder.mul(row, c_out), t0)])
+                    wb = builder.shuffle_vector(
+                        builder.insert_element(undef, w, ir.Constant(i32, 0)), undef, splat
+                    )
+                    for k in range(nv):
+                        vp = builder.gep(zp, [const(LANES * k)], inbounds=True)
+                        zv = builder.load(builder.bitcast(vp, zty.as_pointer()), align=4)
+                        if z_int:
+                            zv = builder.sitofp(zv, vty)
+                        builder.store(
+                            builder.call(fma, [wb, zv, builder.load(acc[j][k])]), acc[j][k]
+                        )
+        for k in range(nv):
+            a = [builder.load(acc[j][k]) for j in range(4)]
+            total = builder.fadd(builder.fadd(a[0], a[1]), builder.fadd(a[2], a[3]))
+            off = builder.add(builder.mul(i, c_out), builder.add(t0, const(LANES * k)))
+            op = builder.bitcast(builder.gep(oa.data, [off], inbounds=True), vty.as_pointer())
+            builder.store(builder.fadd(builder.load(op, align=4), total), op, align=4)
+        return context.get_dummy_value()
+
+    return codegen
+
+
+def _basis_intrinsic(width: int):
+    """Numba intrinsic (z, src, index, weight, ptr, out, kk, i, t0) -> None for one width."""
+
+    def typer(typingctx, z, src, index, weight, ptr, out, kk, i, t0):
+        arrays = (z, src, index, weight, ptr, out)
+        if not all(isinstance(a, types.Array) and a.layout == "C" for a in arrays):
+            return None
+        if z.dtype not in (types.float32, types.int32) or (z.ndim, index.ndim, out.ndim) != (
+            2,
+            2,
+            2,
+        ):
+            return None
+        if weight.dtype != types.float32 or out.dtype != types.float32 or ptr.dtype != types.int64:
+            return None
+        if not all(isinstance(a.dtype, types.Integer) for a in (src, index)):
+            return None
+        sig = types.void(z, src, index, weight, ptr, out, types.int64, types.int64, types.int64)
+        return sig, _basis_codegen(width)
+
+    typer.__name__ = f"_basis{width}"
+    return intrinsic(typer)
+
+
+_basis64, _basis32, _basis16 = (_basis_intrinsic(w) for w in BASIS_WIDTHS)
 
 
 @numba.njit(inline="always", fastmath=FASTMATH)
-def _basis_row(z, src, index, weight, ptr, kk, out, acc, i):  # pragma: no cover - compiled
+def _basis_row_generic(z, src, index, weight, ptr, kk, out, acc, i):  # pragma: no cover
+    """Row i of `basis_messages` outside the tiles: one sum in (edge, basis) order."""
     c_out = out.shape[1]
     for o in range(c_out):
         acc[o] = 0.0
@@ -145,6 +409,23 @@ def _basis_row(z, src, index, weight, ptr, kk, out, acc, i):  # pragma: no cover
                     acc[o] += w * np.float32(z[row, o])
     for o in range(c_out):
         out[i, o] += acc[o]
+
+
+@numba.njit(inline="always", fastmath=FASTMATH)
+def _basis_row(z, src, index, weight, ptr, kk, out, acc, i):  # pragma: no cover - compiled
+    """Row i of `basis_messages`: register tiles where 16 | C_out and 4 basis terms."""
+    c_out = out.shape[1]
+    if index.shape[1] != 4 or c_out % 16 != 0:
+        _basis_row_generic(z, src, index, weight, ptr, kk, out, acc, i)
+    elif c_out % 64 == 0:
+        for t0 in range(0, c_out, 64):
+            _basis64(z, src, index, weight, ptr, out, kk, i, t0)
+    elif c_out % 32 == 0:
+        for t0 in range(0, c_out, 32):
+            _basis32(z, src, index, weight, ptr, out, kk, i, t0)
+    else:
+        for t0 in range(0, c_out, 16):
+            _basis16(z, src, index, weight, ptr, out, kk, i, t0)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=FASTMATH)
@@ -167,16 +448,25 @@ def basis_messages(z, src, index, weight, ptr, kk: int, out) -> None:
 
     z [N_src kk, C_out] (float32, or int32 codes of the int8 runtime: converted per term);
     index int [E, 4], weight float32 [E, 4] (spline basis); edges dst-sorted with row pointers
-    ptr int64 [N + 1]; out float32 [N, C_out]. Per row one float32 sum in (edge, basis) order.
+    ptr int64 [N + 1]; out float32 [N, C_out]. Summation order: module docstring. Arguments
+    are made C-contiguous here (copies only where they are not).
     """
     n = ptr.shape[0] - 1
     if n <= 0:
         return
+    if z.dtype != np.int32:
+        z = np.ascontiguousarray(z, np.float32)
+    z, src, index = np.ascontiguousarray(z), np.ascontiguousarray(src), np.ascontiguousarray(index)
+    weight = np.ascontiguousarray(weight, np.float32)
+    ptr = np.ascontiguousarray(ptr, np.int64)
+    dst = np.ascontiguousarray(out, np.float32)  # out itself where it is already
     bounds = parallel_chunks(ptr, index.shape[1] * out.shape[1])
     if bounds is None:
-        basis_messages_serial(z, src, index, weight, ptr, np.int64(kk), out, 0, n)
+        basis_messages_serial(z, src, index, weight, ptr, np.int64(kk), dst, 0, n)
     else:
-        basis_messages_parallel(z, src, index, weight, ptr, np.int64(kk), out, bounds)
+        basis_messages_parallel(z, src, index, weight, ptr, np.int64(kk), dst, bounds)
+    if dst is not out:
+        out[...] = dst
 
 
 def dst_csr(dst: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -105,6 +105,58 @@ def test_csr_messages_same_bits_and_exact(c_in, c_out):
     assert np.all(np.abs(one - ref) <= f32_dot_bound(k, 1.0) * scale)
 
 
+def _tile_order_reference(feats, src, widx, ptr, table, init):
+    """The documented register-tile order (kernels module docstring), emulated in numpy float32.
+
+    Exact emulation only for products that are exact in float32 (features are powers of two):
+    then each fused multiply-add rounds once, as a float32 add of the exact product does.
+    """
+    c_in, c_out = feats.shape[1], table.shape[2]
+    _, k_sums, _ = next(t for t in kernels.TILES if c_out % t[0] == 0)
+    out = init.copy()
+    for i in range(ptr.shape[0] - 1):
+        acc = np.zeros((k_sums, c_out), np.float32)
+        for e in range(ptr[i], ptr[i + 1]):
+            for c in range(c_in):
+                acc[c % k_sums] += feats[src[e], c] * table[widx[e], c]
+        if k_sums == 2:
+            out[i] += acc[0] + acc[1]
+        else:
+            out[i] += (acc[0] + acc[1]) + (acc[2] + acc[3])
+    return out
+
+
+@pytest.mark.parametrize(
+    "c_in,c_out", [(19, 16), (5, 16), (3, 32), (7, 48), (33, 64), (2, 128), (6, 96), (1, 64)]
+)
+def test_csr_messages_register_tile_order(c_in, c_out):
+    """Every tile width (16, 32, 64, repeated tiles) and channel tail (c_in mod K) sums in the
+    documented order, bit for bit, serial and forced parallel; zero inputs change nothing."""
+    rng = np.random.default_rng(c_in * 1000 + c_out)
+    n, entries = 150, 9
+    src, ptr = _csr(rng, n, n, 9)
+    widx = rng.integers(0, entries, src.size)
+    feats = (2.0 ** rng.integers(-3, 4, (n, c_in))).astype(np.float32)
+    feats[rng.random((n, c_in)) < 0.4] = 0.0  # ReLU-like zeros: the skipping tile and the others
+    table = rng.standard_normal((entries, c_in, c_out)).astype(np.float32)
+    init = rng.standard_normal((n, c_out)).astype(np.float32)
+    ref = _tile_order_reference(feats, src, widx, ptr, table, init)
+    serial = init.copy()
+    kernels.csr_messages_serial(feats, src, widx, ptr, table, serial, 0, n)
+    np.testing.assert_array_equal(serial, ref)
+    forced = init.copy()
+    kernels.csr_messages_parallel(feats, src, widx, ptr, table, forced, kernels.row_chunks(ptr, 5))
+    np.testing.assert_array_equal(forced, ref)
+    # int32 indices and non-contiguous arguments take the same path (copied where needed)
+    wide = np.zeros((n, 2 * c_in), np.float32)
+    wide[:, ::2] = feats
+    out_f = np.asfortranarray(init)
+    kernels.csr_messages(
+        wide[:, ::2], src.astype(np.int32), widx.astype(np.int32), ptr, table, out_f
+    )
+    np.testing.assert_array_equal(out_f, ref)
+
+
 def test_basis_messages_same_bits_and_exact():
     rng = np.random.default_rng(3)
     n, n_src, kk, c_out = 30_000, 4000, 25, 32
@@ -134,6 +186,41 @@ def test_basis_messages_same_bits_and_exact():
         np.add.at(scale, dst, np.abs(terms).sum(1))
         # + one float32 rounding of each int32 code (|z| < 2^20 < 2^24: exact)
         assert np.all(np.abs(one - ref) <= f32_dot_bound(12 * 4 + 1, 1.0) * scale)
+
+
+@pytest.mark.parametrize("c_out", [16, 32, 48, 64, 128])
+def test_basis_messages_register_tile_order(c_out):
+    """`basis_messages` tiles sum in the documented order (4 partials, one per basis term),
+    bit for bit against a numpy float32 emulation (weights powers of two or zero: every product
+    exact, so each fused multiply-add rounds as a float32 add does), float32 and int32 z."""
+    rng = np.random.default_rng(c_out)
+    n, n_src, kk = 120, 40, 25
+    src, ptr = _csr(rng, n, n_src, 8)
+    index = rng.integers(0, kk, (src.size, 4))
+    weight = (2.0 ** rng.integers(-4, 1, (src.size, 4))).astype(np.float32)
+    weight[rng.random((src.size, 4)) < 0.3] = 0.0
+    z32 = rng.standard_normal((n_src * kk, c_out)).astype(np.float32)
+    zi = rng.integers(-(2**20), 2**20, (n_src * kk, c_out)).astype(np.int32)
+    for z in (z32, zi):
+        init = rng.standard_normal((n, c_out)).astype(np.float32)
+        ref = init.copy()
+        zf = z.astype(np.float32)  # exact: |z| < 2^24
+        for i in range(n):
+            acc = np.zeros((4, c_out), np.float32)
+            for e in range(ptr[i], ptr[i + 1]):
+                for j in range(4):
+                    acc[j] += weight[e, j] * zf[src[e] * kk + index[e, j]]
+            ref[i] += (acc[0] + acc[1]) + (acc[2] + acc[3])
+        serial = init.copy()
+        kernels.basis_messages_serial(z, src, index, weight, ptr, np.int64(kk), serial, 0, n)
+        np.testing.assert_array_equal(serial, ref)
+        forced = init.copy()
+        bounds = kernels.row_chunks(ptr, 5)
+        kernels.basis_messages_parallel(z, src, index, weight, ptr, np.int64(kk), forced, bounds)
+        np.testing.assert_array_equal(forced, ref)
+        out_f = np.asfortranarray(init)  # non-contiguous out: copied and written back
+        kernels.basis_messages(z, src.astype(np.int32), index, weight, ptr, kk, out_f)
+        np.testing.assert_array_equal(out_f, ref)
 
 
 def test_int8_scatter_and_rows_exact_any_split():
