@@ -24,7 +24,10 @@ pixel, newest first). The batch queue's content is reproduced by a per-pixel low
 ``pix_lo[q]`` = index of q's ``fifo_depth``-th newest event of the window (`fifo_cutoff`): an entry
 j of q is visible iff ``j >= pix_lo[q]``. The asynchronous runtime (runtime/incremental_graph.py)
 runs the same kernel causally, without ``pix_lo``: it differs only when a pixel receives more
-than ``fifo_depth`` events in the window.
+than ``fifo_depth`` events in the window. `search_insert_t` is the kernel with the time of each
+pixel's newest pushed event kept beside the rings (``ring_t``): a candidate pixel whose newest
+event is outside the gate is passed over without reading its ring (its walk would stop at that
+first entry), the same neighbours with fewer memory reads.
 """
 
 from __future__ import annotations
@@ -122,14 +125,38 @@ def fifo_cutoff(x, y, width, depth, pix_lo):  # pragma: no cover - compiled
             pix_lo[q] = i
 
 
+T_NONE = np.iinfo(np.int64).min  # ``ring_t`` of a pixel that holds no event
+
+
 @numba.njit(cache=True, nogil=True)
 def _search(
-    xi, yi, ti, tcol, base, floor0, pix_lo, ring, head, width, height, dxs, dys, gate, k_max, row
+    xi,
+    yi,
+    ti,
+    tcol,
+    base,
+    floor0,
+    pix_lo,
+    ring,
+    head,
+    ring_t,
+    width,
+    height,
+    dxs,
+    dys,
+    gate,
+    k_max,
+    row,
 ):  # pragma: no cover - compiled
-    """One event's search (see `search_insert`): row[:k_max] = seqs found, -1 padded."""
+    """One event's search (see `search_insert`): row[:k_max] = seqs found, -1 padded.
+
+    A pixel whose newest entry is outside the gate (``ring_t[q] < ti - gate``, or no entry) is
+    passed over without reading its ring: the ring walk would stop at that first entry.
+    """
     depth = ring.shape[1]
     cut = pix_lo.shape[0] > 0
     n_off = dxs.shape[0]
+    t_min = ti - gate
     found = 0
     for k in range(n_off):
         if found == k_max:
@@ -139,8 +166,11 @@ def _search(
         if xx < 0 or yy < 0 or xx >= width or yy >= height:
             continue
         q = yy * width + xx
-        c = min(head[q], depth)
-        slot = (head[q] - 1) % depth
+        if ring_t[q] < t_min:
+            continue
+        hq = head[q]
+        c = min(hq, depth)
+        slot = (hq - 1) % depth
         floor = max(floor0, pix_lo[q]) if cut else floor0
         for _ in range(c):  # newest first
             j = ring[q, slot]
@@ -156,6 +186,42 @@ def _search(
 
 
 @numba.njit(cache=True, nogil=True)
+def search_insert_t(
+    x,
+    y,
+    t,
+    seq0,
+    tcol,
+    base,
+    lo,
+    pix_lo,
+    ring,
+    head,
+    ring_t,
+    width,
+    height,
+    dxs,
+    dys,
+    gate,
+    k_max,
+    nbr,
+):  # pragma: no cover - compiled
+    """`search_insert` with the rings' newest times kept in ``ring_t`` [W*H] (int64, the time of
+    pixel q's newest pushed event, `T_NONE` for an empty pixel; updated by each push), which
+    lets the search skip stale pixels (`_search`). Same results as `search_insert`."""
+    depth = ring.shape[1]
+    for i in range(x.shape[0]):
+        _search(
+            x[i], y[i], t[i], tcol, base, lo, pix_lo, ring, head, ring_t, width, height, dxs, dys,
+            gate, k_max, nbr[i],
+        )  # fmt: skip
+        q = y[i] * width + x[i]
+        ring[q, head[q] % depth] = seq0 + i
+        head[q] += 1
+        ring_t[q] = t[i]
+
+
+@numba.njit(cache=True, nogil=True)
 def search_insert(
     x, y, t, seq0, tcol, base, lo, pix_lo, ring, head, width, height, dxs, dys, gate, k_max, nbr
 ):  # pragma: no cover - compiled
@@ -167,31 +233,35 @@ def search_insert(
     ``ring[q, :]`` holds pixel q's newest ``ring.shape[1]`` seqs (``head[q]`` = events pushed).
     For each i: nbr[i, :k_max] = seqs found in spiral order (``dxs``, ``dys``), newest first
     within a pixel, at most k_max, -1 padded; then i is pushed. Requires k_max >= 1 and
-    ring.shape[1] >= 1.
+    ring.shape[1] >= 1. (`search_insert_t` is this kernel with the newest times kept across
+    calls; here they are read from the rings, O(W H).)
     """
     depth = ring.shape[1]
-    for i in range(x.shape[0]):
-        _search(
-            x[i], y[i], t[i], tcol, base, lo, pix_lo, ring, head, width, height, dxs, dys, gate,
-            k_max, nbr[i],
-        )  # fmt: skip
-        q = y[i] * width + x[i]
-        ring[q, head[q] % depth] = seq0 + i
-        head[q] += 1
+    ring_t = np.full(head.shape[0], T_NONE, np.int64)
+    for q in range(head.shape[0]):
+        if head[q] > 0:
+            j = ring[q, (head[q] - 1) % depth]
+            if j >= lo:  # an expired newest entry stops the walk at once: as if empty
+                ring_t[q] = tcol[j - base]
+    search_insert_t(
+        x, y, t, seq0, tcol, base, lo, pix_lo, ring, head, ring_t, width, height, dxs, dys, gate,
+        k_max, nbr,
+    )  # fmt: skip
 
 
 @numba.njit(cache=True, nogil=True)
 def replay_search(
-    x, y, t, seq0, want, ring, head, width, height, dxs, dys, gate, k_max, nbr
+    x, y, t, seq0, want, ring, head, ring_t, width, height, dxs, dys, gate, k_max, nbr
 ):  # pragma: no cover - compiled
     """Causal searches of some events of a stored stretch, from empty rings (the same search).
 
     Events i = 0..N-1 (seq ``seq0 + i``, time-sorted) are pushed in order into ``ring`` /
-    ``head``, which must be empty on entry (``head`` all zero; it is zero again on return).
-    Before its push, every event with ``want[i]`` searches exactly as `search_insert` with
-    ``lo = seq0`` (no ``pix_lo``): its row r (r-th wanted event) of ``nbr`` gets the seqs found.
-    Gives the asynchronous graph's in-edges of old events over the live window ``seq0..``
-    (runtime/incremental_graph.py, re-search after expiry).
+    ``head`` / ``ring_t``, which must be empty on entry (``head`` all zero, ``ring_t`` all
+    `T_NONE`; so they are again on return). Before its push, every event with ``want[i]``
+    searches exactly as `search_insert` with ``lo = seq0`` (no ``pix_lo``): its row r (r-th
+    wanted event) of ``nbr`` gets the seqs found. Gives the asynchronous graph's in-edges of old
+    events over the live window ``seq0..`` (runtime/incremental_graph.py, re-search after
+    expiry).
     """
     depth = ring.shape[1]
     no_cut = np.zeros(0, np.int64)
@@ -199,15 +269,18 @@ def replay_search(
     for i in range(x.shape[0]):
         if want[i]:
             _search(
-                x[i], y[i], t[i], t, seq0, seq0, no_cut, ring, head, width, height, dxs, dys,
-                gate, k_max, nbr[r],
+                x[i], y[i], t[i], t, seq0, seq0, no_cut, ring, head, ring_t, width, height, dxs,
+                dys, gate, k_max, nbr[r],
             )  # fmt: skip
             r += 1
         q = y[i] * width + x[i]
         ring[q, head[q] % depth] = seq0 + i
         head[q] += 1
+        ring_t[q] = t[i]
     for i in range(x.shape[0]):
-        head[y[i] * width + x[i]] = 0
+        q = y[i] * width + x[i]
+        head[q] = 0
+        ring_t[q] = T_NONE
 
 
 PARALLEL_MIN_EVENTS = 20_000  # batch windows below: the serial `search_insert`
@@ -341,9 +414,10 @@ def build_event_graph(
     else:
         ring = np.empty((npix, depth), np.int64)
         head = np.zeros(npix, np.int64)
-        search_insert(
-            x, y, t, 0, t, 0, 0, pix_lo, ring, head, int(params.width), int(params.height),
-            dxs, dys, int(params.time_gate_us), int(k_max), nbr,
+        ring_t = np.full(npix, T_NONE, np.int64)
+        search_insert_t(
+            x, y, t, 0, t, 0, 0, pix_lo, ring, head, ring_t, int(params.width),
+            int(params.height), dxs, dys, int(params.time_gate_us), int(k_max), nbr,
         )  # fmt: skip
     full = np.concatenate([idx[:, None], nbr], axis=1)  # self edge first, then visit order
     keep = full >= 0

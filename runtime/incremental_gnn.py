@@ -70,6 +70,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from eventad.runtime import incremental_kernels as _ik
+from eventad.runtime import threads
 from eventad.runtime.errors import InputError
 from eventad.runtime.gnn import GraphNetwork, GraphOutput, GraphState, SplineWeights
 from eventad.runtime.incremental_graph import IncrementalEventGraph
@@ -83,7 +84,7 @@ from eventad.runtime.pooling import (
     voxel_counts,
     voxel_size,
 )
-from eventad.runtime.sampling import normalised_positions, sample_nodes
+from eventad.runtime.sampling import channel_last, normalised_positions, sample_nodes_hwc
 from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
 
 FRAME_POLICIES = ("insertion", "refresh")
@@ -228,7 +229,10 @@ class _Conv:
             )
             # W = sum_j B_j W_k(j) per offset, float64 in a fixed order (bit-equal to the einsum
             # it replaces, and independent of which offsets are built together)
-            _ik.basis_weights(index, weight, self.kernel64, self.cache[self.n_cached : need])
+            build = _ik.basis_weights
+            if missing.size >= 512 and threads.apply() > 1:  # offsets independent: same bits
+                build = _ik.basis_weights_parallel
+            build(index, weight, self.kernel64, self.cache[self.n_cached : need])
             self.slot[missing] = np.arange(self.n_cached, need)
             self.n_cached = need
             macs.add(f"{self.key}.lutbuild", missing.size * 4 * self.c_in * self.c_out)
@@ -389,11 +393,27 @@ def _union(*arrays: np.ndarray) -> np.ndarray:
     return a[keep]
 
 
+def _with_new(old: np.ndarray, n0: int, n1: int) -> np.ndarray:
+    """Sorted union of ``old`` (sorted, unique, < n0) and the new rows n0..n1-1."""
+    new = np.arange(n0, n1, dtype=np.int64)
+    if old.size and old[-1] >= n0:  # not expected (old rows only); the general union
+        return _union(old, new)
+    return np.concatenate([old.astype(np.int64, copy=False), new])
+
+
 def _segments(sorted_keys: np.ndarray) -> np.ndarray:
     """Start of each run of equal values in a sorted array."""
     if sorted_keys.size == 0:
         return np.zeros(0, np.int64)
     return np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+
+
+def _segment_max(members, mv, z_a, z_b, stamp, x, x_stamp, against_current: bool) -> None:
+    """`incremental_kernels.segment_max`, in parallel over voxels for large inputs (same bits)."""
+    if members.size >= _ik.PARALLEL_MIN_ROWS and threads.apply() > 1:
+        _ik.segment_max_parallel(members, mv, z_a, z_b, stamp, x, x_stamp, against_current)
+    else:
+        _ik.segment_max(members, mv, z_a, z_b, stamp, x, x_stamp, against_current)
 
 
 def _rows_changed(new: np.ndarray, old: np.ndarray) -> np.ndarray:
@@ -483,6 +503,7 @@ class IncrementalGNN:
         # source offset (runtime/incremental_kernels.py pair_slots): [m1 x NB] int32
         m1 = self.levels[0].m if self.levels else 0
         self._pair_geom = (m1, 1, 1, 0, 0)
+        self._vox_cols = np.zeros((3, 0), np.int64)
         n_slots = 0
         if self.levels:
             grid = st0.pool_grid
@@ -493,6 +514,7 @@ class IncrementalGNN:
             ax = int(np.ceil(r / (float(size[0]) * self.width))) + 1
             ay = int(np.ceil(r / (float(size[1]) * self.height))) + 1
             self._pair_geom = (m1, nx, nx * ny, ax, ay)
+            self._vox_cols = _ik.voxel_columns(m1, nx, nx * ny)
             n_slots = m1 * (2 * ax + 1) * (2 * ay + 1) * (m1 // (nx * ny))
         self.edge_count1 = np.zeros(n_slots, np.int32)
 
@@ -503,7 +525,8 @@ class IncrementalGNN:
                 "maps", "", expected=f"{len(self.net.stages)} fusion maps", got=len(maps)
             )
         self.frame_index += 1
-        self.frames[self.frame_index] = [np.asarray(m, np.float32) for m in maps]
+        # channel-last [h, w, C] (runtime/sampling.py): a node's corner reads are contiguous
+        self.frames[self.frame_index] = [channel_last(m) for m in maps]
         if self.frame_policy == "refresh" and self.graph.num_live:
             events = self.graph.window_events()
             t_now = self.graph.t_now
@@ -518,15 +541,37 @@ class IncrementalGNN:
         for k in [k for k in self.frames if k < min(oldest, self.frame_index)]:
             del self.frames[k]
 
-    def _sample(self, level_map: int, pos_norm: np.ndarray, stamps: np.ndarray) -> np.ndarray:
-        """Image feature of map ``level_map`` at float32 positions [N, 2], per node's frame."""
+    def _sample(
+        self,
+        level_map: int,
+        pos_norm: np.ndarray,
+        stamps: np.ndarray | int,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Image feature of map ``level_map`` at float32 positions [N, 2], per node's frame
+        (``stamps`` [N], or one int for all); written into ``out`` [N, C] if given."""
         c = self.img_channels[level_map]
-        out = np.zeros((pos_norm.shape[0], c), np.float32)
+        n = pos_norm.shape[0]
+        if np.ndim(stamps) == 0:  # one frame for every node: no masks
+            s = int(stamps)
+            if out is None:
+                out = np.empty((n, c), np.float32)
+            if s == NO_FRAME:
+                out[:] = 0.0
+                return out
+            return sample_nodes_hwc(
+                self.frames[s][level_map], pos_norm, self.width, self.height, out
+            )
+        if out is None:
+            out = np.zeros((n, c), np.float32)
+        else:
+            out[:] = 0.0
         for s in np.unique(stamps).tolist():
             if s == NO_FRAME:
                 continue
             m = stamps == s
-            out[m] = sample_nodes(self.frames[s][level_map], pos_norm[m], self.width, self.height)
+            fmap = self.frames[s][level_map]
+            out[m] = sample_nodes_hwc(fmap, pos_norm[m], self.width, self.height)
         return out
 
     # ------------------------------------------------------------------ update
@@ -601,14 +646,14 @@ class IncrementalGNN:
         cols = g.store.cols
         r = slice(n0 - g.store.base, n1 - g.store.base)
         pos_norm = normalised_positions(cols["x"][r], cols["y"][r], self.width, self.height)
-        stamps = np.full(n1 - n0, self.frame_index, np.int64)
-        cols["stamp"][r] = stamps
-        cols["xin"][r] = np.concatenate(
-            [cols["p"][r].astype(np.float32)[:, None], self._sample(0, pos_norm, stamps), pos_norm],
-            axis=1,
-        )
+        cols["stamp"][r] = self.frame_index
+        xin = cols["xin"][r]  # [polarity, image feature (map 0), position]
+        c0 = self.img_channels[0]
+        xin[:, 0] = cols["p"][r]
+        self._sample(0, pos_norm, self.frame_index, xin[:, 1 : 1 + c0])
+        xin[:, 1 + c0 :] = pos_norm
         if self.levels:
-            cols["img"][r] = self._sample(1, pos_norm, stamps)
+            self._sample(1, pos_norm, self.frame_index, cols["img"][r])
             vt = cols["t"][r] == int(cols["t"][n1 - 1 - g.store.base])  # the newest: t/T = 1
             cols["vox"][r] = _voxel(pos_norm, vt, self.net.stages[0].pool_grid)
 
@@ -616,7 +661,8 @@ class IncrementalGNN:
         """S(feat) on stage-0 rows: self edge + live in-edges; float32 [R, C_out]."""
         g = self.graph
         cols = g.store.cols
-        src, key, ptr, n_msg = _ik.stage0_csr(
+        par = rows_seq.size >= _ik.PARALLEL_MIN_ROWS and threads.apply() > 1
+        src, key, ptr, n_msg = (_ik.stage0_csr_parallel if par else _ik.stage0_csr)(
             rows_seq, cols["nbr"], cols["x"], cols["y"], g.lo, g.store.base, conv.w.radius,
             conv.root_key,
         )  # fmt: skip
@@ -632,15 +678,19 @@ class IncrementalGNN:
         b = g.store.base
         st = self.net.stages[0]
         ca, cb = self.convs[0]
-        new = np.arange(n0, n1, dtype=np.int64)
         lost = _union(self._lost_in_edges(e0, e1), researched)
-        ra = _union(lost, new)
+        # row sets are sorted: their old rows (< n0) come first, then every new row n0..n1-1
+        ra = _with_new(lost, n0, n1)
+        new_rows = slice(n0 - b, n1 - b)
         if ra.size:
             h_new = np.maximum(self._conv0(ca, ra, "xin"), 0.0)
-            old_part = np.isin(ra, lost, assume_unique=True)
-            ch = ra[old_part][_rows_changed(h_new[old_part], cols["h"][ra[old_part] - b])]
-            cols["h"][ra - b] = h_new
-            rb = _union(ra, g.out_neighbors(ch))
+            na = int(np.searchsorted(ra, n0))
+            old_a = ra[:na]
+            ch = old_a[_rows_changed(h_new[:na], cols["h"][old_a - b])]
+            cols["h"][old_a - b] = h_new[:na]
+            cols["h"][new_rows] = h_new[na:]
+            nb = g.out_neighbors(ch)
+            rb = _with_new(_union(old_a, nb[nb < n0]), n0, n1)
         else:
             rb = ra
         rows[f"{st.name}.conv_a"] = int(ra.size)
@@ -653,9 +703,10 @@ class IncrementalGNN:
         out = np.maximum(
             self._conv0(cb, rb, "h") + _linear_rows(xin, st.skip_weight, st.skip_bias), 0.0
         ).astype(np.float32)
-        is_old = rb < n0
+        nb_old = int(np.searchsorted(rb, n0))
+        old_b = rr[:nb_old]
         diff = np.ones(rb.size, bool)
-        diff[is_old] = _rows_changed(out[is_old], cols["out"][rr[is_old]])
+        diff[:nb_old] = _rows_changed(out[:nb_old], cols["out"][old_b])
         changed = rb[diff]
         old_changed = changed[changed < n0]
         old_z = (
@@ -663,7 +714,8 @@ class IncrementalGNN:
             if self.levels
             else np.zeros((0, 0), np.float32)
         )
-        cols["out"][rr] = out
+        cols["out"][old_b] = out[:nb_old]
+        cols["out"][new_rows] = out[nb_old:]
         return changed, (old_changed, old_z), lost
 
     def _lost_in_edges(self, e0: int, e1: int) -> np.ndarray:
@@ -712,7 +764,8 @@ class IncrementalGNN:
         mv0, mv1 = self._moved_newest(n0, n1)
         # --- edges: level-0 edges removed (touching expired events, or re-keyed because their
         # destination left the t/T = 1 voxel) and added (new events, re-keyed ones)
-        k_exp = _ik.pair_keys_range(nbr_all, vox, e0, e1, e0, b, m)
+        vgeom = (self._vox_cols, m, self._pair_geom[2], self._pair_geom[3], self._pair_geom[4])
+        slot_exp = _ik.pair_slots_range(nbr_all, vox, e0, e1, e0, b, *vgeom)
         nbr_lost = nbr_all[lost - b]  # searched-again rows: new lists, all live
         hit = (nbr_lost >= e0) & (nbr_lost < e1)
         d_lost = np.broadcast_to(lost[:, None], nbr_lost.shape)[hit]
@@ -724,15 +777,15 @@ class IncrementalGNN:
         if re_seq.size and mv1 > mv0:  # a re-searched moved row: its edges are handled above
             keep = ~np.isin(d_mv, re_seq)
             s_mv, d_mv = s_mv[keep], d_mv[keep]
-        key_rem = np.concatenate(
+        slot_rem = np.concatenate(
             [
-                k_exp,
-                _ik.pair_keys(
+                slot_exp,
+                _ik.pair_slots_of(
                     np.concatenate([s_lost, s_re_old, s_mv]),
                     np.concatenate([d_lost, d_re_old, d_mv]),
                     vox,
                     b,
-                    m,
+                    *vgeom,
                 ),
             ]
         )
@@ -743,20 +796,18 @@ class IncrementalGNN:
         hit = nbr_re >= g.lo
         s_re = nbr_re[hit]
         d_re = np.broadcast_to(re_seq[:, None], nbr_re.shape)[hit]
-        key_add = np.concatenate(
+        slot_add = np.concatenate(
             [
-                _ik.pair_keys_range(nbr_all, vox, n0, n1, g.lo, b, m),
-                _ik.pair_keys(
-                    np.concatenate([s_re, s_mv]), np.concatenate([d_re, d_mv]), vox, b, m
+                _ik.pair_slots_range(nbr_all, vox, n0, n1, g.lo, b, *vgeom),
+                _ik.pair_slots_of(
+                    np.concatenate([s_re, s_mv]), np.concatenate([d_re, d_mv]), vox, b, *vgeom
                 ),
             ]
         )
         edge_dst = np.zeros(0, np.int64)
-        if key_rem.size or key_add.size:
+        if slot_rem.size or slot_add.size:
             geom = self._pair_geom
-            gone, came = _ik.update_pair_counts(
-                self.edge_count1, _ik.pair_slots(key_rem, *geom), _ik.pair_slots(key_add, *geom)
-            )
+            gone, came = _ik.update_pair_counts(self.edge_count1, slot_rem, slot_add)
             gone, came = _ik.slot_pairs(gone, *geom), _ik.slot_pairs(came, *geom)
             if gone.size or came.size:
                 kept = lvl.keys[~np.isin(lvl.keys, gone, assume_unique=True)]
@@ -814,15 +865,15 @@ class IncrementalGNN:
             lvl.x[fresh] = -np.inf
             lvl.stamp[fresh] = NO_FRAME
             if grow.size:
-                order = np.argsort(gv, kind="stable")
-                _ik.segment_max(
+                order = _ik.stable_order(gv, m)  # argsort(gv, kind="stable")
+                _segment_max(
                     grow[order] - b, gv[order], out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, True
                 )
         fv = np.flatnonzero(full)
         if fv.size:
             members, mv, starts = self._members0(full)
             if reduce == "max":
-                _ik.segment_max(members, mv, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, False)
+                _segment_max(members, mv, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, False)
             else:  # float32 sequential mean in batch (seq) order, as the batch pooling
                 z = np.concatenate([out_cur[members], img_cur[members]], axis=1)
                 cnt = np.diff(np.append(starts, mv.size))

@@ -1,6 +1,6 @@
 """The event graph, kept up to date as events arrive and expire (asynchronous runtime).
 
-Same definition and the same kernel as the batch builder (runtime/graph.py `search_insert`):
+Same definition and the same kernel as the batch builder (runtime/graph.py `search_insert_t`):
 event i gets its self edge, then up to ``max_neighbors - 1`` older events of the window in
 SpiralOut order around its pixel (newest first within a pixel, ``t_i - t_j <= time_gate_us``);
 edges point older -> newer. ``nbr[i]`` holds the sources in visit order.
@@ -45,10 +45,11 @@ import numpy as np
 from eventad.runtime.errors import InputError
 from eventad.runtime.events import EVENT_DTYPE
 from eventad.runtime.graph import (
+    T_NONE,
     GraphParams,
     check_events,
     replay_search,
-    search_insert,
+    search_insert_t,
     spiral_offsets,
 )
 
@@ -149,9 +150,11 @@ class IncrementalEventGraph:
         npix = params.width * params.height
         self.fifo = np.full((npix, max(self.per_pixel, 1)), -1, dtype=np.int64)
         self.fifo_ptr = np.zeros(npix, dtype=np.int64)
+        self.fifo_t = np.full(npix, T_NONE, dtype=np.int64)  # t of each pixel's newest event
         # empty rings for the re-search after expiry (`replay_search` leaves them empty)
         self._replay_ring = np.empty_like(self.fifo)
         self._replay_head = np.zeros(npix, dtype=np.int64)
+        self._replay_t = np.full(npix, T_NONE, dtype=np.int64)
         self.researched_total = 0  # events searched again after expiry, since construction
         self.lo = 0  # first live seq
         self.hi = 0  # next seq
@@ -240,9 +243,10 @@ class IncrementalEventGraph:
         cols["p"][rows] = events["p"]
         cols["nbr"][rows] = -1
         if self.per_pixel > 0 and self.k > 0:
-            search_insert(
+            search_insert_t(
                 x, y, t, start, cols["t"], b, self.lo, self._no_cut, self.fifo, self.fifo_ptr,
-                p.width, p.height, self._dxs, self._dys, p.time_gate_us, self.k, cols["nbr"][rows],
+                self.fifo_t, p.width, p.height, self._dxs, self._dys, p.time_gate_us, self.k,
+                cols["nbr"][rows],
             )  # fmt: skip
         self.hi = start + n
         return GraphDelta(
@@ -273,7 +277,8 @@ class IncrementalEventGraph:
         replay_search(
             self.col("x", self.lo, last + 1), self.col("y", self.lo, last + 1),
             self.col("t", self.lo, last + 1), self.lo, want, self._replay_ring,
-            self._replay_head, p.width, p.height, self._dxs, self._dys, p.time_gate_us, k, new,
+            self._replay_head, self._replay_t, p.width, p.height, self._dxs, self._dys,
+            p.time_gate_us, k, new,
         )  # fmt: skip
         self.store.cols["nbr"][seqs - b, :k] = new
         self.researched_total += int(seqs.size)
@@ -317,8 +322,8 @@ class IncrementalEventGraph:
     def fixed_nbytes(self) -> int:
         """Bytes that do not depend on the window: the rings, live and for the re-search."""
         return int(
-            self.fifo.nbytes + self.fifo_ptr.nbytes
-            + self._replay_ring.nbytes + self._replay_head.nbytes
+            self.fifo.nbytes + self.fifo_ptr.nbytes + self.fifo_t.nbytes
+            + self._replay_ring.nbytes + self._replay_head.nbytes + self._replay_t.nbytes
         )  # fmt: skip
 
     def window_edges(self) -> tuple[np.ndarray, np.ndarray]:

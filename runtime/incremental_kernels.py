@@ -23,8 +23,16 @@ tests/test_incremental_gnn.py checks them against those sequences.
   (out, img) rows and stamps (``np.maximum.reduceat``), optionally against the current value;
 * ``members_by_voxel``: live events of flagged voxels sorted by (voxel, seq), a stable
   counting sort (``argsort(kind="stable")``);
+* ``stable_order``: ``argsort(kind="stable")`` of voxel ids as a counting sort;
 * ``basis_weights``: kernel-mode W(dx, dy) = sum_j B_j W_k(j) per offset (the einsum over a
-  gathered [E, 4, C_in, C_out] float64 array it replaces, bit for bit).
+  gathered [E, 4, C_in, C_out] float64 array it replaces, bit for bit);
+* ``pair_slots_range`` / ``pair_slots_of``: ``pair_slots`` of ``pair_keys_range`` /
+  ``pair_keys`` in one pass, the voxel columns read from a [3, m] table (`voxel_columns`)
+  instead of five integer divisions per edge;
+* ``stage0_csr_parallel``, ``segment_max_parallel``, ``basis_weights_parallel``: the same
+  results in parallel over rows / voxels / offsets (each output is written by one iteration in
+  the serial kernel's order, so the bits do not depend on the thread count); used above
+  ``PARALLEL_MIN_ROWS`` rows (512 offsets), where a parallel launch pays for itself.
 
 Sizes: N rows, E edges, K = max_neighbors - 1, m voxels of the pool-1 level. All O(N K + m).
 """
@@ -353,3 +361,177 @@ def basis_weights(index, weight, kernel64, out):  # pragma: no cover - compiled
                     acc[o] += wj * kernel64[kj, i, o]
             for o in range(co):
                 out[e, i, o] = acc[o]
+
+
+def voxel_columns(m: int, nx: int, nxy: int) -> np.ndarray:
+    """int64 [3, m]: per voxel id v = vx + nx vy + nxy vt its (vx, vy, vt), the lookup table of
+    `pair_slots_range` / `pair_slots_of` (no divisions per edge)."""
+    v = np.arange(m, dtype=np.int64)
+    r = v % nxy
+    return np.ascontiguousarray(np.stack([r % nx, r // nx, v // nxy]))
+
+
+@numba.njit(inline="always")
+def _slot(vs, vd, cols, nb, wy, nt1, ax, ay):  # pragma: no cover - compiled
+    """`pair_slots` of the pair (vs, vd) from the voxel table ``cols`` (`voxel_columns`)."""
+    dvx = cols[0, vs] - cols[0, vd]
+    dvy = cols[1, vs] - cols[1, vd]
+    if dvx < -ax or dvx > ax or dvy < -ay or dvy > ay:
+        raise ValueError("voxel pair farther apart than the edge radius allows")
+    return vd * nb + ((dvx + ax) * wy + dvy + ay) * nt1 + cols[2, vs]
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_slots_range(
+    nbr, vox, start, stop, valid_from, base, cols, m, nxy, ax, ay
+):  # pragma: no cover - compiled
+    """``pair_slots(pair_keys_range(nbr, vox, start, stop, valid_from, base, m), ...)`` in one
+    pass (same slots, same order), with the voxel columns from ``cols`` [3, m]."""
+    nt1 = m // nxy
+    wy = 2 * ay + 1
+    nb = (2 * ax + 1) * wy * nt1
+    k = nbr.shape[1]
+    out = np.empty((stop - start) * k, np.int64)
+    c = 0
+    for d in range(start, stop):
+        dr = d - base
+        vd = vox[dr]
+        for j in range(k):
+            s = nbr[dr, j]
+            if s >= valid_from:
+                vs = vox[s - base]
+                if vs != vd:
+                    out[c] = _slot(vs, vd, cols, nb, wy, nt1, ax, ay)
+                    c += 1
+    return out[:c]
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_slots_of(src_seq, dst_seq, vox, base, cols, m, nxy, ax, ay):  # pragma: no cover
+    """``pair_slots(pair_keys(src_seq, dst_seq, vox, base, m), ...)`` in one pass."""
+    nt1 = m // nxy
+    wy = 2 * ay + 1
+    nb = (2 * ax + 1) * wy * nt1
+    out = np.empty(src_seq.shape[0], np.int64)
+    c = 0
+    for i in range(src_seq.shape[0]):
+        vs = vox[src_seq[i] - base]
+        vd = vox[dst_seq[i] - base]
+        if vs != vd:
+            out[c] = _slot(vs, vd, cols, nb, wy, nt1, ax, ay)
+            c += 1
+    return out[:c]
+
+
+# rows below which stage0_csr / segment_max stay on one thread: a parallel launch costs up to
+# milliseconds on a loaded host, more than these O(rows) passes save at the bench's 10k-40k rows
+PARALLEL_MIN_ROWS = 1 << 17
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def stage0_csr_parallel(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: no cover
+    """`stage0_csr` in parallel over rows (a count pass, a prefix sum, a fill pass: every row
+    is written at the offset the serial kernel gives it, so the result is the same)."""
+    n = rows_seq.shape[0]
+    k = nbr.shape[1]
+    cnt = np.empty(n, np.int64)
+    for i in numba.prange(n):
+        row = rows_seq[i] - base
+        c = 2
+        for j in range(k):
+            if nbr[row, j] >= lo:
+                c += 1
+        cnt[i] = c
+    ptr = np.empty(n + 1, np.int64)
+    ptr[0] = 0
+    for i in range(n):
+        ptr[i + 1] = ptr[i] + cnt[i]
+    total = ptr[n]
+    src = np.empty(total, np.int64)
+    key = np.empty(total, np.int64)
+    self_key = _lut_key(0, 0, r)
+    for i in numba.prange(n):
+        row = rows_seq[i] - base
+        p = ptr[i]
+        src[p] = row
+        key[p] = root_key
+        src[p + 1] = row
+        key[p + 1] = self_key
+        p += 2
+        xd = x[row]
+        yd = y[row]
+        for j in range(k):
+            s = nbr[row, j]
+            if s >= lo:
+                sr = s - base
+                src[p] = sr
+                key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
+                p += 1
+    return src, key, ptr, total - n
+
+
+@numba.njit(cache=True, nogil=True)
+def run_starts(mv):  # pragma: no cover - compiled
+    """Start of each run of equal values of ``mv`` [N], then N: int64 [runs + 1]."""
+    n = mv.shape[0]
+    c = 0
+    for i in range(n):
+        if i == 0 or mv[i] != mv[i - 1]:
+            c += 1
+    out = np.empty(c + 1, np.int64)
+    c = 0
+    for i in range(n):
+        if i == 0 or mv[i] != mv[i - 1]:
+            out[c] = i
+            c += 1
+    out[c] = n
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def segment_max_parallel(
+    members, mv, z_a, z_b, stamp, x, x_stamp, against_current
+):  # pragma: no cover - compiled
+    """`segment_max` in parallel over runs (each run writes its own voxel, members in the same
+    order as the serial kernel: the same bits, -0.0 / NaN included). Runs of one voxel must be
+    contiguous (members sorted by voxel)."""
+    st = run_starts(mv)
+    for r in numba.prange(st.shape[0] - 1):
+        segment_max(
+            members[st[r] : st[r + 1]], mv[st[r] : st[r + 1]], z_a, z_b, stamp, x, x_stamp,
+            against_current,
+        )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def basis_weights_parallel(index, weight, kernel64, out):  # pragma: no cover - compiled
+    """`basis_weights` in parallel over offsets (each offset's matrix on its own: same bits)."""
+    ci = kernel64.shape[1]
+    co = kernel64.shape[2]
+    for e in numba.prange(index.shape[0]):
+        acc = np.empty(co, np.float64)
+        for i in range(ci):
+            acc[:] = 0.0
+            for j in range(index.shape[1]):
+                wj = weight[e, j]
+                kj = index[e, j]
+                for o in range(co):
+                    acc[o] += wj * kernel64[kj, i, o]
+            for o in range(co):
+                out[e, i, o] = acc[o]
+
+
+@numba.njit(cache=True, nogil=True)
+def stable_order(keys, m):  # pragma: no cover - compiled
+    """``np.argsort(keys, kind="stable")`` of integer keys in [0, m): a counting sort, O(N + m)."""
+    start = np.zeros(m + 1, np.int64)
+    for i in range(keys.shape[0]):
+        start[keys[i] + 1] += 1
+    for v in range(m):
+        start[v + 1] += start[v]
+    out = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        v = keys[i]
+        out[start[v]] = i
+        start[v] += 1
+    return out
