@@ -12,17 +12,21 @@ Quantisation (all scales float32):
 A product x W is computed as ``s_x s_w[c] * sum_k (q_k - z) W_q[k, c]`` with the sum in int32.
 
 Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/gnn.py), int8:
-- mode "lut":    per edge m_e = (q_src - z) LUT_q[row_e] (int32), summed over the edges into
-                 each node in int32 (exact, order-free), dequantised once: s_x s_lut[c] sum_e m_e.
-                 Edges are grouped by LUT row: one uint8 x int8 product per row with at least
-                 MIN_GEMM_EDGES edges (onnxruntime's intra-op threads), a direct int32 loop for
-                 the rows with fewer; the int32 scatter into the nodes is split over threads by
-                 output channel (exact, so the same bits for any thread count).
-- mode "kernel": z = (q - z) [R | K_0 | ... | K_24] in one int32 product, dequantised, then the
-                 four basis weights per edge (float32) and the edge sum (float32).
-The root term is dequantised with its own scales; the bias stays float32.
+- mode "lut":    root r_i = (q_i - z) R_q and per edge m_e = (q_src - z) LUT_q[row_e], both in
+                 int32, summed over the edges into each node in int32 (exact, order-free) and
+                 dequantised once per node: out = (float32(r_i) s_x s_R + b) + float32(sum_e m_e)
+                 s_x s_lut (numpy's operation order). One pass of runtime/int8_kernels.py's
+                 destination-row kernel (vpdpbusd on VNNI hosts, else int16 pairs; parallel over
+                 row chunks, the same bits for any thread count); the edges in dst order with their
+                 LUT rows are computed once per graph and shared by the two convs of a stage.
+- mode "kernel": z = (q - z) [K_0 | ... | K_24 | R] in one int32 product (R last, so the kernel
+                 terms are rows of a reshape, no copy), then the four basis weights per edge and
+                 the edge sum in float32 (kernels.basis_messages, int32 terms converted there).
+The root term is dequantised with its own scales; the bias stays float32. ``x @ Int8Linear``
+(the skip) is the same kernel with no edges and no bias: float32(int32 product) s_x s_w.
 
-Integer products use onnxruntime's ``MatMulInteger`` (uint8 x int8 -> int32; VNNI kernels on
+Mode "kernel"'s product is int8_kernels.integer_product on VNNI hosts (when (kk + 1) C_out is a
+multiple of 16), else onnxruntime's ``MatMulInteger`` (uint8 x int8 -> int32; VNNI kernels on
 x86) through one tiny model encoded here without the ``onnx`` package (the runtime does not
 depend on it). At first use a probe with extreme codes checks it is exact (AVX2 CPUs without
 VNNI can saturate 16-bit pair sums); if not, an exact float32/float64 BLAS product is used.
@@ -37,7 +41,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from eventad.runtime import kernels, threads
+from eventad.runtime import int8_kernels, kernels, threads
 from eventad.runtime.kernels import basis_messages, dst_csr
 from eventad.runtime.qdq_cpu import varint
 from eventad.runtime.spline import edge_attributes, spline_basis
@@ -85,6 +89,28 @@ class ActQuant:
         if self.dtype == "int8":
             return (np.clip(v, -127, 127) + SYMMETRIC_ZERO_POINT).astype(np.uint8)
         return np.clip(v + self.zero_point, 0, 255).astype(np.uint8)
+
+    def _clip_args(self) -> tuple[np.float32, np.float32, np.float32, np.float32]:
+        """(1 / scale, offset, lo, hi): codes = clip(rint(x / scale) + offset, lo, hi)."""
+        if self.dtype == "int8":
+            offset, lo = SYMMETRIC_ZERO_POINT, 1  # clip(v, -127, 127) + 128
+        else:
+            offset, lo = self.zero_point, 0
+        return np.float32(1.0 / self.scale), np.float32(offset), np.float32(lo), np.float32(255)
+
+    def codes_and_pairs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(`codes` of x [N, C_in], the int16 pairs of codes - code_zero_point as int32
+        [N * ceil(C_in / 2)]) in one pass (runtime/int8_kernels.py `quantize_pairs`)."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        return int8_kernels.quantize_pairs(x, *self._clip_args(), np.int32(self.code_zero_point))
+
+    def kernel_codes(self, x: np.ndarray, quads: bool) -> np.ndarray:
+        """The int32 activations `int8_kernels.conv_rows` takes: code quads (``quads``, the VNNI
+        layout) or the pairs of `codes_and_pairs`."""
+        if not quads:
+            return self.codes_and_pairs(x)[1]
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        return int8_kernels.quantize_quads(x, *self._clip_args()).view(np.int32).reshape(-1)
 
     def dequantize(self, codes: np.ndarray) -> np.ndarray:
         return (codes.astype(np.float32) - self.code_zero_point) * np.float32(self.scale)
@@ -184,6 +210,10 @@ class IntegerMatmul:
         so.log_severity_level = 3
         if threads:
             so.intra_op_num_threads = threads
+        # No spin-waiting after a run: the products alternate with numba's parallel kernels on
+        # the same cores, and spinning onnxruntime workers steal their time (measured:
+        # docs/quantize.md, "CPU int8 graph kernel").
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return ort.InferenceSession(matmul_integer_model(), so, providers=["CPUExecutionProvider"])
 
     def _run(self, a: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
@@ -259,23 +289,24 @@ class Int8SplineWeights:
 
     def __post_init__(self) -> None:
         c_in, c_out = self.root_q.shape
-        if self.mode == "kernel":  # root and the K*K kernels in one integer product
+        if self.mode == "kernel":  # the K*K kernels and the root in one integer product
             kk = self.table_q.shape[0]
             fused = np.concatenate(
-                [self.root_q, self.table_q.transpose(1, 0, 2).reshape(c_in, kk * c_out)], axis=1
+                [self.table_q.transpose(1, 0, 2).reshape(c_in, kk * c_out), self.root_q], axis=1
             )
-            deq = np.concatenate(
-                [
-                    np.broadcast_to(self.root_scale, (c_out,)),
-                    np.tile(np.broadcast_to(self.table_scale, (c_out,)), kk),
-                ]
-            )
+            root_deq = np.broadcast_to(self.root_scale, (c_out,)) * np.float32(self.act.scale)
             object.__setattr__(self, "_fused", np.ascontiguousarray(fused, dtype=np.int8))
+            object.__setattr__(self, "_root_deq", root_deq.astype(np.float32))
+            quads = None  # the product by runtime/int8_kernels.py where VNNI and 16 | columns
+            if int8_kernels.HAS_VNNI and fused.shape[1] % int8_kernels.LANES == 0:
+                quads = int8_kernels.quad_table(
+                    np.zeros((0, c_in, fused.shape[1]), np.int8), fused, self.act.code_zero_point
+                )
+            object.__setattr__(self, "_fused_quads", quads)
+        else:  # the LUT and the root in runtime/int8_kernels.py's layout
             object.__setattr__(
-                self, "_fused_scale", (deq * np.float32(self.act.scale)).astype(np.float32)
+                self, "_packed", _pack(self.table_q, self.root_q, self.act.code_zero_point)
             )
-        else:
-            object.__setattr__(self, "_tables", [np.ascontiguousarray(t) for t in self.table_q])
 
     @property
     def c_out(self) -> int:
@@ -291,73 +322,57 @@ class Int8SplineWeights:
         height: int,
     ) -> np.ndarray:
         """S(x) for x [N, C_in] float32 on edges src -> dst; returns [N, C_out] float32."""
-        mm = integer_matmul()
-        q = self.act.codes(x)
         zp = self.act.code_zero_point
         s_x = np.float32(self.act.scale)
         n, c_out = x.shape[0], self.c_out
         if self.mode == "kernel":
-            y = mm(q, self._fused, zp)
-            out = y[:, :c_out].astype(np.float32) * self._fused_scale[:c_out] + self.bias
+            kk = self.table_q.shape[0]
+            if self._fused_quads is None:  # [N, (kk + 1) C_out]: K_0..K_24, R
+                y = integer_matmul()(self.act.codes(x), self._fused, zp)
+            else:
+                a = self.act.kernel_codes(x, True)
+                y = int8_kernels.integer_product(a, *self._fused_quads, n)
+            out = y[:, kk * c_out :].astype(np.float32) * self._root_deq + self.bias
             if src.shape[0] == 0:
                 return out.astype(np.float32)
             ptr, src_d, index, weight = _edge_basis(
                 pos, src, dst, width, height, self.max_offset, self.kernel_size
             )
-            kk = self.table_q.shape[0]
-            z = np.ascontiguousarray(y[:, c_out:]).reshape(n * kk, c_out)
+            # node j's kernel k is row j (kk + 1) + k of this view (no copy; row kk is the root)
+            z = y.reshape(n * (kk + 1), c_out)
             agg = np.zeros((n, c_out), dtype=np.float32)
-            basis_messages(z, src_d, index, weight, ptr, kk, agg)
+            basis_messages(z, src_d, index, weight, ptr, kk + 1, agg)
             return (out + agg * (s_x * self.table_scale)).astype(np.float32)
-        out = mm(q, self.root_q, zp).astype(np.float32) * (s_x * self.root_scale) + self.bias
+        t, corr = self._packed
+        a = self.act.kernel_codes(x, corr is not None)
         if src.shape[0] == 0:
-            return out.astype(np.float32)
-        g = _lut_groups(pos, src, dst, self.radius)
-        agg = np.zeros((n, c_out), dtype=np.int32)
-        blocks = _channel_blocks(src.shape[0] * self.table_q.shape[1], c_out)
-        ys, ds = [], []
-        for r in g.big_rows:  # one int8 product per LUT row
-            s, e = g.starts[r], g.starts[r + 1]
-            y = mm(_gather_rows(q, g.src_sorted[s:e]), self._tables[r], zp)
-            if blocks <= 1:
-                scatter_add_int32(agg, g.dst_sorted[s:e], y)
-            else:  # one parallel scatter of every product (a launch per row costs more)
-                ys.append(y)
-                ds.append(g.dst_sorted[s:e])
-        if ys:
-            scatter_add_int32(agg, np.concatenate(ds), np.concatenate(ys), blocks)
-        if g.small_rows.size:  # rows with few edges: a direct int32 loop beats a call
-            lut_rows_int32(
-                q,
-                np.int32(zp),
-                g.src_sorted,
-                g.dst_sorted,
-                g.starts,
-                g.small_rows,
-                self.table_q,
-                agg,
-                blocks,
-            )
-        return (out + agg.astype(np.float32) * (s_x * self.table_scale)).astype(np.float32)
+            ptr, src_sorted, rows = np.zeros(n + 1, np.int64), src, src
+        else:
+            ptr, src_sorted, rows = _lut_csr(pos, src, dst, self.radius)
+        return int8_kernels.conv_rows(
+            a,
+            t,
+            np.asarray(src_sorted, np.int64),
+            np.asarray(rows, np.int64),
+            ptr,
+            s_x * self.root_scale,
+            self.bias,
+            s_x * self.table_scale,
+            corr,
+        )
+
+
+def _pack(table_q: np.ndarray, root_q: np.ndarray, zp: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """(t, corr) of `int8_kernels.conv_rows`: the VNNI quad layout on hosts with avx512vnni,
+    else the int16 pairs (corr None). table_q int8 [R, C_in, C_out] (R may be 0), root_q
+    [C_in, C_out]."""
+    table_q, root_q = np.asarray(table_q, np.int8), np.asarray(root_q, np.int8)
+    if int8_kernels.HAS_VNNI:
+        return int8_kernels.quad_table(table_q, root_q, zp)
+    return int8_kernels.pair_table(table_q, root_q), None
 
 
 # ---- per-graph edge terms, shared by the two convs of a stage -----------------------------
-
-
-MIN_GEMM_EDGES = 128  # a LUT row with fewer edges is done by the direct loop (`lut_rows_int32`)
-
-
-@dataclass(frozen=True, eq=False)
-class _LutGroups:
-    """Edges grouped by LUT row: ``src_sorted``/``dst_sorted`` in row order, row r's edges at
-    ``starts[r] .. starts[r + 1] - 1``; non-empty rows with >= MIN_GEMM_EDGES edges in
-    ``big_rows``, the others in ``small_rows``."""
-
-    src_sorted: np.ndarray
-    dst_sorted: np.ndarray
-    starts: np.ndarray
-    big_rows: np.ndarray
-    small_rows: np.ndarray
 
 
 class _EdgeCache:
@@ -400,24 +415,12 @@ def clear_edge_caches() -> None:
     _BASIS_CACHE.clear()
 
 
-def _lut_groups(pos: np.ndarray, src: np.ndarray, dst: np.ndarray, radius: int) -> _LutGroups:
-    def compute() -> _LutGroups:
-        src_sorted, dst_sorted, starts = _group_edges(
-            np.ascontiguousarray(pos, dtype=np.int64),
-            src.astype(np.int64, copy=False),
-            dst.astype(np.int64, copy=False),
-            int(radius),
-        )
-        counts = np.diff(starts)
-        return _LutGroups(
-            src_sorted,
-            dst_sorted,
-            starts,
-            np.flatnonzero(counts >= MIN_GEMM_EDGES),
-            np.flatnonzero((counts > 0) & (counts < MIN_GEMM_EDGES)),
-        )
-
-    return _LUT_CACHE.get(pos, src, dst, ("lut", radius), compute)
+def _lut_csr(pos: np.ndarray, src: np.ndarray, dst: np.ndarray, radius: int):
+    """(ptr int64 [N + 1], src int64 [E], rows int64 [E]): the edges sorted stably by
+    destination with each sorted edge's LUT row (int8_kernels.lut_terms); cached per graph."""
+    return _LUT_CACHE.get(
+        pos, src, dst, ("lut", radius), lambda: int8_kernels.lut_terms(pos, src, dst, radius)
+    )
 
 
 def _edge_basis(pos, src, dst, width: int, height: int, max_offset: float, kernel_size: int):
@@ -440,41 +443,9 @@ def _edge_basis(pos, src, dst, width: int, height: int, max_offset: float, kerne
     )
 
 
-@numba.njit(cache=True, nogil=True)
-def _group_edges(pos, src, dst, radius):  # pragma: no cover - compiled
-    """Edges sorted (stably) by LUT row = `spline.lut_index` of (pos[src] - pos[dst]).
-
-    Returns (src_sorted, dst_sorted, starts [(2r+1)^2 + 1]): a counting sort, O(E).
-    """
-    side = 2 * radius + 1
-    n_edges = src.shape[0]
-    rows = np.empty(n_edges, np.int64)
-    starts = np.zeros(side * side + 1, np.int64)
-    for e in range(n_edges):
-        dx = min(max(pos[src[e], 0] - pos[dst[e], 0], -radius), radius) + radius
-        dy = min(max(pos[src[e], 1] - pos[dst[e], 1], -radius), radius) + radius
-        rows[e] = dx * side + dy
-        starts[rows[e] + 1] += 1
-    for k in range(side * side):
-        starts[k + 1] += starts[k]
-    fill = starts[:-1].copy()
-    src_sorted = np.empty(n_edges, np.int64)
-    dst_sorted = np.empty(n_edges, np.int64)
-    for e in range(n_edges):
-        i = fill[rows[e]]
-        src_sorted[i] = src[e]
-        dst_sorted[i] = dst[e]
-        fill[rows[e]] += 1
-    return src_sorted, dst_sorted, starts
-
-
-@numba.njit(cache=True, nogil=True)
-def _gather_rows(q, index):  # pragma: no cover - compiled
-    """q[index] for a 2-D uint8 array (row copies; faster than numpy's fancy indexing)."""
-    out = np.empty((index.shape[0], q.shape[1]), q.dtype)
-    for i in range(index.shape[0]):
-        out[i, :] = q[index[i], :]
-    return out
+# ---- int32 scatter and per-LUT-row loops of the earlier grouped LUT path: no longer called by
+# `Int8SplineWeights.apply` (runtime/int8_kernels.py replaced them); kept because
+# tests/test_threads.py still tests them. Remove with that test.
 
 
 def _channel_blocks(work: int, c_out: int) -> int:
@@ -570,14 +541,27 @@ class Int8Linear:
         self.weight_scale = np.asarray(weight_scale, dtype=np.float32)
         self.act = act
         self._scale = (self.weight_scale * np.float32(act.scale)).astype(np.float32)
+        c_in, c_out = self.weight_q.shape
+        self._packed = _pack(
+            np.zeros((0, c_in, c_out), np.int8), self.weight_q, act.code_zero_point
+        )
+        self._zero = np.zeros(c_out, np.float32)
 
     @property
     def shape(self) -> tuple[int, int]:
         return tuple(self.weight_q.shape)  # type: ignore[return-value]
 
     def __rmatmul__(self, x: np.ndarray) -> np.ndarray:
-        y = integer_matmul()(self.act.codes(x), self.weight_q, self.act.code_zero_point)
-        return y.astype(np.float32) * self._scale
+        """float32(int32 (codes - zp) @ weight_q) * s_x s_w [N, C_out] by the int8 kernel
+        (runtime/int8_kernels.py, a conv with no edges and no bias)."""
+        t, corr = self._packed
+        a = self.act.kernel_codes(x, corr is not None)
+        n = int(np.shape(x)[0])
+        none = np.zeros(0, np.int64)
+        return int8_kernels.conv_rows(
+            a, t, none, none, np.zeros(n + 1, np.int64), self._scale, self._zero, self._zero,
+            corr,
+        )  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------

@@ -175,11 +175,12 @@ def test_lut_graph_spreads_rows_within_the_radius():
     assert len(np.unique(pos, axis=0)) == 900  # one node per pixel
 
 
-def _count_integer_products(monkeypatch) -> list[tuple[int, ...]]:
-    """Record the A-operand shape of every integer product the runtime makes."""
-    from eventad.runtime import int8
+def _count_integer_products(monkeypatch) -> list[tuple]:
+    """Record every integer product the runtime makes: the A-operand shape of onnxruntime's
+    (IntegerMatmul), ("conv_rows", N) / ("integer_product", N) for runtime/int8_kernels.py's."""
+    from eventad.runtime import int8, int8_kernels
 
-    calls: list[tuple[int, ...]] = []
+    calls: list[tuple] = []
     orig = int8.IntegerMatmul.__call__
 
     def counted(self, a, b, zp):
@@ -187,6 +188,15 @@ def _count_integer_products(monkeypatch) -> list[tuple[int, ...]]:
         return orig(self, a, b, zp)
 
     monkeypatch.setattr(int8.IntegerMatmul, "__call__", counted)
+    for name in ("conv_rows", "integer_product"):
+        fn = getattr(int8_kernels, name)
+
+        def kernel(*args, _fn=fn, _name=name, **kw):
+            out = _fn(*args, **kw)
+            calls.append((_name, out.shape[0]))
+            return out
+
+        monkeypatch.setattr(int8_kernels, name, kernel)
     return calls
 
 
@@ -196,11 +206,9 @@ def test_synthetic_int8_lut_runs_the_int8_kernel(monkeypatch):
     assert m.name == "lut_int8"
     assert m.work == 2 * 2000 * (8 + 1) * 32 * 32  # same count as the fp32 kernel
     assert m.work == measure_lut(nodes=2000, degree=8, repeats=1).work
-    # 2 calls (warm-up + 1 timed), each: the root product over all 2000 nodes, then one product
-    # per LUT row (~16000 / 49 edges each, above int8.MIN_GEMM_EDGES): 49 row products
-    assert calls.count((2000, 32)) == 2
-    rows = [a for a in calls if a != (2000, 32)]
-    assert len(rows) == 2 * 49 and sum(a[0] for a in rows) == 2 * 2000 * 8
+    # 2 calls (warm-up + 1 timed), each: the root product and the edge messages of all 2000
+    # nodes in one pass of the int8 LUT kernel (runtime/int8_kernels.py), no onnxruntime product
+    assert calls == [("conv_rows", 2000)] * 2
     assert "quantised (int8 per channel)" in m.detail
 
 
