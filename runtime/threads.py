@@ -6,6 +6,10 @@
 rows) call ``apply()`` first: ``numba.set_num_threads`` is per calling thread, so a worker
 thread that runs graph work gets the process-wide count too, not numba's default.
 
+The same count limits numpy's BLAS (``xin @ skip_weight`` of the batch runtime, the dense peak
+of the benchmarks) through threadpoolctl: BLAS pools start when numpy is imported, so an
+environment variable set later (``OPENBLAS_NUM_THREADS``) would not reach them.
+
 Results do not depend on the count: every output row is written by one thread, which sums its
 edges in a fixed order (tests/test_threads.py checks bitwise equality for 1 and 2 threads).
 """
@@ -21,6 +25,22 @@ import numba
 
 _LOCK = threading.Lock()
 _THREADS: int | None = None  # None: not set yet (all cores at first use)
+_BLAS_FIRST = None  # the first threadpool_limits object: it restores the libraries' defaults
+
+
+def _set_blas_threads(n: int | None) -> None:
+    """Limit the loaded BLAS libraries to n threads (None: back to their own defaults)."""
+    global _BLAS_FIRST
+    from threadpoolctl import threadpool_limits
+
+    if n is None:
+        if _BLAS_FIRST is not None:
+            _BLAS_FIRST.restore_original_limits()
+            _BLAS_FIRST = None
+        return
+    limiter = threadpool_limits(limits=int(n), user_api="blas")
+    if _BLAS_FIRST is None:
+        _BLAS_FIRST = limiter
 
 
 def max_threads() -> int:
@@ -32,7 +52,8 @@ def graph_threads(n: int | None = None) -> int:
     """Set the graph kernels' thread count (None or 0: all cores); returns the count in effect.
 
     Values above ``max_threads()`` are capped (numba cannot start more); negative values raise
-    ValueError. Also sets the threads of the int8 integer product (onnxruntime intra-op).
+    ValueError. Also sets the threads of the int8 integer product (onnxruntime intra-op) and
+    of numpy's BLAS.
     """
     global _THREADS
     if n is not None and int(n) < 0:
@@ -45,6 +66,7 @@ def graph_threads(n: int | None = None) -> int:
         from eventad.runtime import int8  # lazy: int8 imports the kernels, which import this
 
         int8.set_integer_matmul_threads(count)
+        _set_blas_threads(count)
     numba.set_num_threads(count)
     return count
 
@@ -83,6 +105,7 @@ def use_threads(n: int | None) -> Iterator[int]:
             with _LOCK:
                 _THREADS = None
             int8.set_integer_matmul_threads(None)
+            _set_blas_threads(None)
             numba.set_num_threads(old_numba)
         else:
             graph_threads(old)

@@ -393,3 +393,18 @@ def test_max_pooling_is_reduceat_any_thread_count():
     got64 = reduce_features(f64, pool, "max")
     assert got64.dtype == np.float64
     np.testing.assert_array_equal(got64, np.maximum.reduceat(f64[pool.order], pool.starts, axis=0))
+
+
+def test_graph_threads_also_limit_blas():
+    """--threads reaches numpy's BLAS pool, which started at import (env variables are late)."""
+    from threadpoolctl import threadpool_info
+
+    def blas() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    if not blas():
+        pytest.skip("numpy without a BLAS threadpoolctl can see")
+    before = blas()
+    with threads.use_threads(1):
+        assert blas() == {1}
+    assert blas() == before  # the previous setting is back

@@ -334,6 +334,10 @@ def run(args: argparse.Namespace) -> dict:
     work = args.work or Path(tempfile.mkdtemp(prefix="eventad-bench-quantize-"))
     work.mkdir(parents=True, exist_ok=True)
     set_integer_matmul_threads(threads)
+    if threads:  # numpy (and its BLAS pool) is loaded by now: the env variables came too late
+        from eventad.runtime.threads import graph_threads
+
+        graph_threads(threads)
     t0 = time.perf_counter()
     results: dict = {
         "kind": "quantize",
