@@ -649,8 +649,14 @@ def run_clip_async(
     ev = clip.events
     t0, t1 = stream_span(ev["t"], clip.frame_times_us)
     source = ArraySource(ev, t0, t1)
+    head = head_runner(backend, cfg, score)
+    return run_realtime(source, gnn, opts, frames=clip_feed(clip, backend, cfg), head=head)
+
+
+def head_runner(backend, cfg, score: str = "prob") -> HeadRunner:
+    """The anomaly head of a Backend, sized by the config's [anomaly] and [sensor] sections."""
     a = cfg.anomaly
-    head = HeadRunner(
+    return HeadRunner(
         backend.head,
         a.event_layers,
         a.event_hidden,
@@ -661,4 +667,3 @@ def run_clip_async(
         a.max_objects,
         score,
     )
-    return run_realtime(source, gnn, opts, frames=clip_feed(clip, backend, cfg), head=head)

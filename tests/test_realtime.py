@@ -287,23 +287,12 @@ def test_micro_batches_by_count_reach_the_same_state(backend, model):
 
 def _clip_run(clip, backend, cfg, opts, image=None):
     """run_realtime over a clip as run_clip_async builds it; ``image`` replaces the CNN call."""
-    from eventad.runtime.realtime import HeadRunner, clip_feed, stream_span
+    from eventad.runtime.realtime import clip_feed, head_runner, stream_span
 
     feed = clip_feed(clip, backend, cfg)
     if image is not None:
         feed.image = image
-    a = cfg.anomaly
-    head = HeadRunner(
-        backend.head,
-        a.event_layers,
-        a.event_hidden,
-        a.box_hidden,
-        a.nearest_nodes,
-        cfg.sensor.width,
-        cfg.sensor.height,
-        a.max_objects,
-        "prob",
-    )
+    head = head_runner(backend, cfg)
     t0, t1 = stream_span(clip.events["t"], clip.frame_times_us)
     gnn = IncrementalGNN(backend.gnn, cfg.graph.window_us)
     return run_realtime(ArraySource(clip.events, t0, t1), gnn, opts, frames=feed, head=head)
