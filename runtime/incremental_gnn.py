@@ -289,15 +289,20 @@ class _Conv:
         return out
 
 
-def _linear_rows(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """x @ weight + bias with the row kernel (no BLAS threads); float32 [N, C_out]."""
-    n = x.shape[0]
+def _linear_rows(
+    x: np.ndarray, weight: np.ndarray, bias: np.ndarray, rows: np.ndarray | None = None
+) -> np.ndarray:
+    """x[rows] @ weight + bias with the row kernel (no BLAS threads); float32 [N, C_out].
+
+    ``rows`` (default: every row of ``x``) are read in place by the kernel, one message per
+    output row, so the result is that of gathering them first, bit for bit."""
+    n = x.shape[0] if rows is None else rows.shape[0]
     out = np.empty((n, weight.shape[1]), np.float32)
     out[:] = bias
     if n:
         _csr_messages(
             np.ascontiguousarray(x, np.float32),
-            np.arange(n, dtype=np.int64),
+            np.arange(n, dtype=np.int64) if rows is None else np.asarray(rows, np.int64),
             np.zeros(n, np.int64),
             np.arange(n + 1, dtype=np.int64),
             np.ascontiguousarray(weight, np.float32)[None],
@@ -399,13 +404,6 @@ def _with_new(old: np.ndarray, n0: int, n1: int) -> np.ndarray:
     if old.size and old[-1] >= n0:  # not expected (old rows only); the general union
         return _union(old, new)
     return np.concatenate([old.astype(np.int64, copy=False), new])
-
-
-def _segments(sorted_keys: np.ndarray) -> np.ndarray:
-    """Start of each run of equal values in a sorted array."""
-    if sorted_keys.size == 0:
-        return np.zeros(0, np.int64)
-    return np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
 
 
 def _segment_max(members, mv, z_a, z_b, stamp, x, x_stamp, against_current: bool) -> None:
@@ -657,16 +655,31 @@ class IncrementalGNN:
             vt = cols["t"][r] == int(cols["t"][n1 - 1 - g.store.base])  # the newest: t/T = 1
             cols["vox"][r] = _voxel(pos_norm, vt, self.net.stages[0].pool_grid)
 
-    def _conv0(self, conv: _Conv, rows_seq: np.ndarray, feat: str) -> np.ndarray:
-        """S(feat) on stage-0 rows: self edge + live in-edges; float32 [R, C_out]."""
+    def _conv0(
+        self, conv: _Conv, rows_seq: np.ndarray, feat: str, prev: tuple | None = None
+    ) -> tuple[np.ndarray, tuple]:
+        """S(feat) on stage-0 rows: self edge + live in-edges; (float32 [R, C_out], the CSR).
+
+        ``prev``: the CSR returned by an earlier call in the same graph state; rows it covers
+        reuse their segments (`stage0_csr_reuse`; the same CSR as a fresh `stage0_csr`)."""
         g = self.graph
         cols = g.store.cols
-        par = rows_seq.size >= _ik.PARALLEL_MIN_ROWS and threads.apply() > 1
-        src, key, ptr, n_msg = (_ik.stage0_csr_parallel if par else _ik.stage0_csr)(
-            rows_seq, cols["nbr"], cols["x"], cols["y"], g.lo, g.store.base, conv.w.radius,
-            conv.root_key,
-        )  # fmt: skip
-        return conv.apply_ext(cols[feat], src, key, ptr, int(n_msg), self.macs)
+        r = conv.w.radius
+        args = (cols["nbr"], cols["x"], cols["y"], g.lo, g.store.base, r, conv.root_key)
+        if prev is not None and prev[0] == r:
+            _, p_rows, p_src, p_key, p_ptr, p_msg, p_root = prev
+            if p_root == conv.root_key and np.array_equal(p_rows, rows_seq):
+                src, key, ptr, n_msg = p_src, p_key, p_ptr, p_msg  # the same rows: as is
+            else:
+                src, key, ptr, n_msg = _ik.stage0_csr_reuse(
+                    rows_seq, p_rows, p_src, p_key, p_ptr, *args
+                )
+        elif rows_seq.size >= _ik.PARALLEL_MIN_ROWS and threads.apply() > 1:
+            src, key, ptr, n_msg = _ik.stage0_csr_parallel(rows_seq, *args)
+        else:
+            src, key, ptr, n_msg = _ik.stage0_csr(rows_seq, *args)
+        csr = (r, rows_seq, src, key, ptr, n_msg, conv.root_key)
+        return conv.apply_ext(cols[feat], src, key, ptr, int(n_msg), self.macs), csr
 
     def _stage0(
         self, e0: int, e1: int, n0: int, n1: int, researched: np.ndarray, rows: dict[str, int]
@@ -682,8 +695,10 @@ class IncrementalGNN:
         # row sets are sorted: their old rows (< n0) come first, then every new row n0..n1-1
         ra = _with_new(lost, n0, n1)
         new_rows = slice(n0 - b, n1 - b)
+        csr_a = None
         if ra.size:
-            h_new = np.maximum(self._conv0(ca, ra, "xin"), 0.0)
+            h_new, csr_a = self._conv0(ca, ra, "xin")
+            np.maximum(h_new, 0.0, out=h_new)  # in place: the same values as a new array
             na = int(np.searchsorted(ra, n0))
             old_a = ra[:na]
             ch = old_a[_rows_changed(h_new[:na], cols["h"][old_a - b])]
@@ -698,11 +713,11 @@ class IncrementalGNN:
         if rb.size == 0:
             return rb, (rb, np.zeros((0, 0), np.float32)), lost
         rr = rb - b
-        xin = cols["xin"][rr]
-        self.macs.add(f"{st.name}.skip", rr.size * xin.shape[1] * st.skip_weight.shape[1])
-        out = np.maximum(
-            self._conv0(cb, rb, "h") + _linear_rows(xin, st.skip_weight, st.skip_bias), 0.0
-        ).astype(np.float32)
+        xin_all = cols["xin"]
+        self.macs.add(f"{st.name}.skip", rr.size * xin_all.shape[1] * st.skip_weight.shape[1])
+        out = self._conv0(cb, rb, "h", csr_a)[0]  # float32; relu(S_b(h) + skip) in place
+        out += _linear_rows(xin_all, st.skip_weight, st.skip_bias, rr)
+        np.maximum(out, 0.0, out=out)
         nb_old = int(np.searchsorted(rb, n0))
         old_b = rr[:nb_old]
         diff = np.ones(rb.size, bool)
@@ -727,9 +742,7 @@ class IncrementalGNN:
         t_last = int(g.store.cols["t"][e1 - 1 - b])
         t = g.col("t")
         stop = g.lo + int(np.searchsorted(t, t_last + self.net.params.time_gate_us, side="right"))
-        nbr = g.col("nbr", g.lo, stop)
-        hit = ((nbr >= e0) & (nbr < e1)).any(axis=1)
-        return np.flatnonzero(hit).astype(np.int64) + g.lo
+        return _ik.rows_citing(g.store.cols["nbr"], g.lo - b, stop - b, e0, e1) + b
 
     # ------------------------------------------------------------------ pooling into stage 1
     def _moved_newest(self, n0: int, n1: int) -> tuple[int, int]:
@@ -938,7 +951,8 @@ class IncrementalGNN:
         ra = ra[alive[ra]]
         hc = np.zeros(0, np.int64)
         if ra.size:
-            h_new = np.maximum(self._conv_pooled(ca, lvl, ra, lvl.xin), 0.0)
+            h_new = self._conv_pooled(ca, lvl, ra, lvl.xin)  # float32; relu in place
+            np.maximum(h_new, 0.0, out=h_new)
             diff = ~was_alive[ra] | _rows_changed(h_new, lvl.h[ra])
             hc = ra[diff]
             lvl.h[ra] = h_new
@@ -947,13 +961,10 @@ class IncrementalGNN:
         rb = rb[alive[rb]]
         oc = np.zeros(0, np.int64)
         if rb.size:
-            xin = lvl.xin[rb]
-            self.macs.add(f"{name}.skip", rb.size * xin.shape[1] * st.skip_weight.shape[1])
-            out = np.maximum(
-                self._conv_pooled(cb, lvl, rb, lvl.h)
-                + _linear_rows(xin, st.skip_weight, st.skip_bias),
-                0.0,
-            ).astype(np.float32)
+            self.macs.add(f"{name}.skip", rb.size * lvl.xin.shape[1] * st.skip_weight.shape[1])
+            out = self._conv_pooled(cb, lvl, rb, lvl.h)  # float32; relu(S_b(h) + skip) in place
+            out += _linear_rows(lvl.xin, st.skip_weight, st.skip_bias, rb)
+            np.maximum(out, 0.0, out=out)
             diff = ~was_alive[rb] | _rows_changed(out, lvl.out[rb])
             oc = rb[diff]
             lvl.out[rb] = out
@@ -1015,20 +1026,19 @@ class IncrementalGNN:
             nxt.stamp[aff] = NO_FRAME
             if members.size:
                 mc = lvl.cluster[members]
-                order = np.argsort(mc, kind="stable")
+                order = _ik.stable_order(mc, nxt.m)  # argsort(mc, kind="stable")
                 members, mc = members[order], mc[order]
-                starts = _segments(mc)
+                bounds = _ik.run_starts(mc)  # run starts, then mc.size
+                starts, cnt = bounds[:-1], np.diff(bounds)
                 heads = mc[starts]
-                cnt = np.diff(np.append(starts, mc.size))
                 seg = np.repeat(np.arange(starts.size), cnt)
-                z = np.concatenate([lvl.out[members], lvl.img[members]], axis=1)
-                if st.pool_reduce == "max":
-                    red = np.maximum.reduceat(z, starts, axis=0)
-                else:  # float32 sequential mean in batch (voxel id) order
-                    red = scatter_mean_f32(z, seg, cnt)
                 nxt.count[heads] = cnt
-                nxt.x[heads] = red
-                nxt.stamp[heads] = np.maximum.reduceat(lvl.stamp[members], starts)
+                if st.pool_reduce == "max":  # np.maximum.reduceat of (out, img), and stamps
+                    _segment_max(members, mc, lvl.out, lvl.img, lvl.stamp, nxt.x, nxt.stamp, False)
+                else:  # float32 sequential mean in batch (voxel id) order
+                    z = np.concatenate([lvl.out[members], lvl.img[members]], axis=1)
+                    nxt.x[heads] = scatter_mean_f32(z, seg, cnt)
+                    nxt.stamp[heads] = np.maximum.reduceat(lvl.stamp[members], starts)
                 pn = pooled_positions(lvl.pos[members], self.width, self.height)
                 nxt.pos[heads] = _pooled_q(pn, seg, cnt, self.width, self.height)
         nxt.stamp_changed = aff[nxt.stamp[aff] != old_stamp[aff]]

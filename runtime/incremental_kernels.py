@@ -29,6 +29,8 @@ tests/test_incremental_gnn.py checks them against those sequences.
 * ``pair_slots_range`` / ``pair_slots_of``: ``pair_slots`` of ``pair_keys_range`` /
   ``pair_keys`` in one pass, the voxel columns read from a [3, m] table (`voxel_columns`)
   instead of five integer divisions per edge;
+* ``stage0_csr_reuse``: ``stage0_csr`` of conv b's rows copying the segments of conv a's CSR
+  for the rows both convs compute (a row's segment depends only on the row and the graph);
 * ``stage0_csr_parallel``, ``segment_max_parallel``, ``basis_weights_parallel``: the same
   results in parallel over rows / voxels / offsets (each output is written by one iteration in
   the serial kernel's order, so the bits do not depend on the thread count); used above
@@ -535,3 +537,85 @@ def stable_order(keys, m):  # pragma: no cover - compiled
         out[start[v]] = i
         start[v] += 1
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def stage0_csr_reuse(
+    rows_seq, prev_rows, prev_src, prev_key, prev_ptr, nbr, x, y, lo, base, r, root_key
+):  # pragma: no cover - compiled
+    """``stage0_csr(rows_seq, ...)`` reusing the segments of an earlier ``stage0_csr`` of
+    ``prev_rows`` (same graph state and radius; both row sets sorted and unique).
+
+    A row's segment depends only on the row (its root, self edge, live ``nbr`` entries), so a row
+    of ``prev_rows`` gets its earlier segment copied with its root key set to ``root_key``; the
+    other rows are computed as ``stage0_csr`` computes them. Same four results, bit for bit.
+    """
+    n = rows_seq.shape[0]
+    k = nbr.shape[1]
+    n_prev = prev_rows.shape[0]
+    ptr = np.empty(n + 1, np.int64)
+    at = np.full(n, -1, np.int64)  # index of the row in prev_rows, or -1
+    ptr[0] = 0
+    total = 0
+    ia = 0
+    for i in range(n):
+        rs = rows_seq[i]
+        while ia < n_prev and prev_rows[ia] < rs:
+            ia += 1
+        if ia < n_prev and prev_rows[ia] == rs:
+            at[i] = ia
+            c = prev_ptr[ia + 1] - prev_ptr[ia]
+        else:
+            row = rs - base
+            c = 2
+            for j in range(k):
+                if nbr[row, j] >= lo:
+                    c += 1
+        total += c
+        ptr[i + 1] = total
+    src = np.empty(total, np.int64)
+    key = np.empty(total, np.int64)
+    self_key = _lut_key(0, 0, r)
+    for i in range(n):
+        p = ptr[i]
+        a = at[i]
+        if a >= 0:
+            q = prev_ptr[a]
+            for j in range(ptr[i + 1] - p):
+                src[p + j] = prev_src[q + j]
+                key[p + j] = prev_key[q + j]
+            key[p] = root_key
+            continue
+        row = rows_seq[i] - base
+        src[p] = row
+        key[p] = root_key
+        src[p + 1] = row
+        key[p + 1] = self_key
+        p += 2
+        xd = x[row]
+        yd = y[row]
+        for j in range(k):
+            s = nbr[row, j]
+            if s >= lo:
+                sr = s - base
+                src[p] = sr
+                key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
+                p += 1
+    return src, key, ptr, total - n
+
+
+@numba.njit(cache=True, nogil=True)
+def rows_citing(nbr, start, stop, s0, s1):  # pragma: no cover - compiled
+    """Rows r in [start, stop) (ascending) with some ``nbr[r, j]`` in [s0, s1): int64 [R];
+    ``np.flatnonzero(((nbr >= s0) & (nbr < s1)).any(axis=1)) + start`` over those rows."""
+    k = nbr.shape[1]
+    out = np.empty(max(stop - start, 0), np.int64)
+    c = 0
+    for r in range(start, stop):
+        for j in range(k):
+            v = nbr[r, j]
+            if v >= s0 and v < s1:
+                out[c] = r
+                c += 1
+                break
+    return out[:c].copy()

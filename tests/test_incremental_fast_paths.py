@@ -191,3 +191,46 @@ def test_stable_order_is_stable_argsort(rng):
         keys = rng.integers(0, m, n)
         np.testing.assert_array_equal(ik.stable_order(keys, m), np.argsort(keys, kind="stable"))
     assert ik.stable_order(np.zeros(0, np.int64), 3).size == 0
+
+
+def test_stage0_csr_reuse_is_a_fresh_csr(rng):
+    """Rows of an earlier CSR copy their segments (root key replaced); the others are searched:
+    the result equals stage0_csr of the new rows, for subsets, supersets and disjoint sets."""
+    n_rows, k = 3000, 15
+    base, lo = 10, 500
+    nbr = rng.integers(0, n_rows + base, (n_rows, k))
+    nbr[rng.random((n_rows, k)) < 0.2] = -1
+    x, y = rng.integers(0, 320, n_rows), rng.integers(0, 240, n_rows)
+    pool = np.arange(lo, n_rows + base)
+    prev = np.sort(rng.choice(pool, 1500, replace=False))
+    p_src, p_key, p_ptr, _ = ik.stage0_csr(prev, nbr, x, y, lo, base, 4, 7)
+    extra = np.setdiff1d(pool, prev)[:400]
+    cases = {
+        "superset": np.union1d(prev, extra),
+        "subset": prev[::3],
+        "disjoint": extra,
+        "same": prev,
+        "empty": np.zeros(0, np.int64),
+    }
+    for name, rows in cases.items():
+        for root in (7, -1):
+            ref = ik.stage0_csr(rows, nbr, x, y, lo, base, 4, root)
+            got = ik.stage0_csr_reuse(rows, prev, p_src, p_key, p_ptr, nbr, x, y, lo, base, 4, root)
+            for a, b in zip(ref, got, strict=True):
+                np.testing.assert_array_equal(a, b, err_msg=name)
+    assert (p_key[p_ptr[:-1]] == 7).all()  # the earlier CSR is left as it was
+
+
+def test_rows_citing_is_the_numpy_mask(rng):
+    nbr = rng.integers(-1, 400, (500, 15))
+    for start, stop, s0, s1 in (
+        (0, 500, 10, 30),
+        (37, 311, 0, 1),
+        (200, 200, 0, 400),
+        (5, 9, 50, 50),
+    ):
+        ref = np.flatnonzero(((nbr[start:stop] >= s0) & (nbr[start:stop] < s1)).any(axis=1))
+        got = ik.rows_citing(nbr, start, stop, s0, s1)
+        np.testing.assert_array_equal(got, ref + start)
+        assert got.dtype == np.int64
+    assert ik.rows_citing(nbr, 0, 500, 10, 30).size > 0
