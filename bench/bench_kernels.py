@@ -17,7 +17,8 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
 * launch: serial vs ``prange`` for small row counts (where `kernels.PARALLEL_MIN_MACS` sits);
 * with ``--bundle``/``--clip``: `GraphNetwork.run` wall on the 1 s window at the clip's
   midpoint, old graph code (a copy of the old spline conv, patched in) and new at 1/2 threads;
-  `build_event_graph` of that window at 1 thread (serial search) and 2 (parallel search).
+  `build_event_graph` of that window at 1 thread (serial search) and 2 (the parallel search
+  forced on: by default it runs from `graph.PARALLEL_SEARCH_MIN_THREADS` threads).
 Features are ReLU outputs of standard normals (half zero) as in `bench_async.lut_kernel_isolated`.
 """
 
@@ -351,17 +352,20 @@ def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
 
     fns = {"old_1": run_with(old, 1), "new_1": run_with(new, 1), "new_2": run_with(new, 2)}
     best = _best(fns, repeats)
-    from eventad.runtime.graph import build_event_graph
+    from eventad.runtime import graph
 
-    build = _best(
-        {
-            f"threads_{k}": _with_threads(
-                k, lambda: build_event_graph(w["x"], w["y"], w["t"], net.params)
-            )
-            for k in (1, 2)
-        },
-        repeats,
-    )
+    def build_with(k: int, parallel: bool):
+        def go():
+            keep = graph.PARALLEL_SEARCH_MIN_THREADS
+            graph.PARALLEL_SEARCH_MIN_THREADS = k if parallel else 1 << 30
+            try:
+                return graph.build_event_graph(w["x"], w["y"], w["t"], net.params)
+            finally:
+                graph.PARALLEL_SEARCH_MIN_THREADS = keep
+
+        return _with_threads(k, go)
+
+    build = _best({"threads_1": build_with(1, False), "threads_2": build_with(2, True)}, repeats)
     a, b = fns["new_1"](), fns["new_2"]()
     same = all(np.array_equal(x.feats, y.feats) for x, y in zip(a.stages, b.stages, strict=True))
     return {"events": int(w.size), "edges_stage0": int(structure[0].src.size),

@@ -60,10 +60,10 @@ DEFAULT_CPU_GATHER_EFFICIENCY = 0.05
 #: share p of one async graph update that runs in parallel, for a profile without a
 #: ``cpu_parallel_fraction`` entry: the Amdahl fit of ``eventad bench async`` 1 vs 2 threads
 #: (``scaling_model.parallel_fraction``) on the development host (docs/budget.md "Engines")
-DEFAULT_CPU_PARALLEL_FRACTION = 0.45
+DEFAULT_CPU_PARALLEL_FRACTION = 0.1
 DEFAULT_CPU_PARALLEL_SOURCE = (
     "eventad bench async --configs tiny,paper --parts graph: scaling_model.parallel_fraction "
-    "0.44-0.47 on the 2-core development host, 2026-12-14"
+    "0.0 (tiny) / 0.11 (paper) on the 2-core development host, 2026-12-15"
 )
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)

@@ -284,6 +284,11 @@ def replay_search(
 
 
 PARALLEL_MIN_EVENTS = 20_000  # batch windows below: the serial `search_insert`
+# The parallel search does ~3.3x the serial one's work (a binary search per visited pixel, the
+# pixel lists): measured 1.02 s at 2 threads vs 0.61 s serial on a 700 k-event window
+# (bench/bench_kernels.py "build_event_graph", 2-core Xeon, load 1.1-1.4), so it can only pay
+# from about 4 threads.
+PARALLEL_SEARCH_MIN_THREADS = 4
 
 
 @numba.njit(cache=True, nogil=True)
@@ -405,7 +410,7 @@ def build_event_graph(
     fifo_cutoff(x, y, int(params.width), int(params.fifo_depth), pix_lo)
     nbr = np.empty((n, k_max), np.int64)
     dxs, dys = spiral_offsets(params.radius_px)
-    if n >= PARALLEL_MIN_EVENTS and threads.apply() > 1:
+    if n >= PARALLEL_MIN_EVENTS and threads.apply() >= PARALLEL_SEARCH_MIN_THREADS:
         pstart, plist = pixel_lists(x, y, int(params.width), npix)
         search_batch_parallel(
             x, y, t, pstart, plist, pix_lo, int(params.width), int(params.height), dxs, dys,

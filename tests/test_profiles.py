@@ -511,7 +511,7 @@ def test_paper_rows_have_no_cpu_engine():
 def test_cpu_gather_efficiency_is_a_fraction(tmp_path):
     text = (resources.files("eventad.profiles") / "jetson-orin-nx-8gb.toml").read_text()
     bad = text.replace(
-        "[assumptions.cpu_gather_efficiency]\nvalue = 0.06",
+        "[assumptions.cpu_gather_efficiency]\nvalue = 0.08",
         "[assumptions.cpu_gather_efficiency]\nvalue = 1.5",
     )
     assert bad != text

@@ -95,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="P",
         help="graph stage on the cpu: the share of an update that runs in parallel (Amdahl's p; "
         "default: the profile's cpu_parallel_fraction, else the development host's measured "
-        "0.45; measure yours with `eventad bench async --json`, scaling_model.parallel_fraction)",
+        "0.1; measure yours with `eventad bench async --json`, scaling_model.parallel_fraction)",
     )
     parser.add_argument(
         "--degree",
