@@ -54,6 +54,37 @@ def _lut_key(dx: int, dy: int, r: int) -> int:  # pragma: no cover - compiled
     return cx * (2 * r + 1) + cy
 
 
+@numba.njit(inline="always")
+def _stage0_count(rows_seq, nbr, lo, base, i):  # pragma: no cover - compiled
+    """Terms of row i in `stage0_csr`: root, self edge, live ``nbr`` entries."""
+    row = rows_seq[i] - base
+    c = 2
+    for j in range(nbr.shape[1]):
+        if nbr[row, j] >= lo:
+            c += 1
+    return c
+
+
+@numba.njit(inline="always")
+def _stage0_fill(rows_seq, nbr, x, y, lo, base, r, root_key, self_key, p, src, key, i):
+    """Write row i's terms of `stage0_csr` from offset p."""  # pragma: no cover - compiled
+    row = rows_seq[i] - base
+    src[p] = row
+    key[p] = root_key
+    src[p + 1] = row
+    key[p + 1] = self_key
+    p += 2
+    xd = x[row]
+    yd = y[row]
+    for j in range(nbr.shape[1]):
+        s = nbr[row, j]
+        if s >= lo:
+            sr = s - base
+            src[p] = sr
+            key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
+            p += 1
+
+
 @numba.njit(cache=True, nogil=True)
 def stage0_csr(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: no cover - compiled
     """Extended CSR of stage-0 rows ``rows_seq`` (seqs, int64 [R]).
@@ -63,38 +94,16 @@ def stage0_csr(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: no cover 
     ``nbr`` entry >= ``lo`` (live) in visit order; E counts the edges (self edges included).
     """
     n = rows_seq.shape[0]
-    k = nbr.shape[1]
     ptr = np.empty(n + 1, np.int64)
     ptr[0] = 0
-    total = 0
     for i in range(n):
-        row = rows_seq[i] - base
-        c = 2
-        for j in range(k):
-            if nbr[row, j] >= lo:
-                c += 1
-        total += c
-        ptr[i + 1] = total
+        ptr[i + 1] = ptr[i] + _stage0_count(rows_seq, nbr, lo, base, i)
+    total = ptr[n]
     src = np.empty(total, np.int64)
     key = np.empty(total, np.int64)
     self_key = _lut_key(0, 0, r)
     for i in range(n):
-        row = rows_seq[i] - base
-        p = ptr[i]
-        src[p] = row
-        key[p] = root_key
-        src[p + 1] = row
-        key[p + 1] = self_key
-        p += 2
-        xd = x[row]
-        yd = y[row]
-        for j in range(k):
-            s = nbr[row, j]
-            if s >= lo:
-                sr = s - base
-                src[p] = sr
-                key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
-                p += 1
+        _stage0_fill(rows_seq, nbr, x, y, lo, base, r, root_key, self_key, ptr[i], src, key, i)
     return src, key, ptr, total - n
 
 
@@ -435,15 +444,9 @@ def stage0_csr_parallel(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: 
     """`stage0_csr` in parallel over rows (a count pass, a prefix sum, a fill pass: every row
     is written at the offset the serial kernel gives it, so the result is the same)."""
     n = rows_seq.shape[0]
-    k = nbr.shape[1]
     cnt = np.empty(n, np.int64)
     for i in numba.prange(n):
-        row = rows_seq[i] - base
-        c = 2
-        for j in range(k):
-            if nbr[row, j] >= lo:
-                c += 1
-        cnt[i] = c
+        cnt[i] = _stage0_count(rows_seq, nbr, lo, base, i)
     ptr = np.empty(n + 1, np.int64)
     ptr[0] = 0
     for i in range(n):
@@ -453,22 +456,7 @@ def stage0_csr_parallel(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: 
     key = np.empty(total, np.int64)
     self_key = _lut_key(0, 0, r)
     for i in numba.prange(n):
-        row = rows_seq[i] - base
-        p = ptr[i]
-        src[p] = row
-        key[p] = root_key
-        src[p + 1] = row
-        key[p + 1] = self_key
-        p += 2
-        xd = x[row]
-        yd = y[row]
-        for j in range(k):
-            s = nbr[row, j]
-            if s >= lo:
-                sr = s - base
-                src[p] = sr
-                key[p] = _lut_key(x[sr] - xd, y[sr] - yd, r)
-                p += 1
+        _stage0_fill(rows_seq, nbr, x, y, lo, base, r, root_key, self_key, ptr[i], src, key, i)
     return src, key, ptr, total - n
 
 
