@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from eventad.runtime.errors import EventADError
+from eventad.runtime.evaluate import scored_rows
 
 
 class AccuracyError(EventADError):
@@ -148,12 +149,7 @@ def score_delta(fp32: Mapping[str, Any], int8: Mapping[str, Any]) -> dict[str, A
     """Per-object |score_int8 - score_fp32| matched by (clip, track, time) from evaluate_bundle."""
 
     def scores(res: Mapping[str, Any]) -> dict[tuple[str, str, int], float]:
-        out = {}
-        for c in res.get("clips", []):
-            for tid, tr in c["tracks"].items():
-                for t, s in zip(tr["t_us"], tr["score"], strict=True):
-                    out[(c["clip_id"], str(tid), int(t))] = float(s)
-        return out
+        return {(c, str(tid), int(t)): float(s) for c, tid, t, s, _ in scored_rows(res)}
 
     a, b = scores(fp32), scores(int8)
     keys = sorted(set(a) & set(b))

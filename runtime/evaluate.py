@@ -624,6 +624,15 @@ def _options_dict(opt: EvaluateOptions) -> dict[str, Any]:
     return d
 
 
+def scored_rows(result: Mapping[str, Any]):
+    """Every scored object of an `evaluate_bundle` result, in its order: (clip_id, track_id,
+    t_us, score, label) per clip, track and time (track_id as the result holds it)."""
+    for c in result.get("clips", []):
+        for tid, tr in c["tracks"].items():
+            for t, s, lab in zip(tr["t_us"], tr["score"], tr["label"], strict=True):
+                yield c["clip_id"], tid, t, s, lab
+
+
 def summary_of(result: Mapping[str, Any]) -> dict[str, Any]:
     """The result without the bulky per-clip series and latency samples (what --json prints)."""
     return {k: v for k, v in result.items() if k not in ("clips", "latency_samples_ms")}
@@ -651,21 +660,9 @@ def write_run(result: Mapping[str, Any], run_dir: str | Path, *, overwrite: bool
         (tmp / SUMMARY_FILE).write_text(json.dumps(summary, indent=1) + "\n")
         (tmp / CLIPS_FILE).write_text(json.dumps(result.get("clips", [])) + "\n")
         with open(tmp / SCORES_FILE, "w") as fh:
-            for c in result.get("clips", []):
-                for tid, tr in c["tracks"].items():
-                    for t, s, lab in zip(tr["t_us"], tr["score"], tr["label"], strict=True):
-                        fh.write(
-                            json.dumps(
-                                {
-                                    "clip": c["clip_id"],
-                                    "t_us": t,
-                                    "track_id": int(tid),
-                                    "score": s,
-                                    "label": lab,
-                                }
-                            )
-                            + "\n"
-                        )
+            for clip, tid, t, s, lab in scored_rows(result):
+                row = {"clip": clip, "t_us": t, "track_id": int(tid), "score": s, "label": lab}
+                fh.write(json.dumps(row) + "\n")
         (tmp / LATENCY_FILE).write_text(
             json.dumps(
                 {"unit": "ms", "per": "frame", "stages": result.get("latency_samples_ms", {})}

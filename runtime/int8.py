@@ -38,10 +38,9 @@ import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
-from eventad.runtime import int8_kernels, kernels, threads
+from eventad.runtime import int8_kernels
 from eventad.runtime.kernels import basis_messages, dst_csr
 from eventad.runtime.qdq_cpu import varint
 from eventad.runtime.spline import edge_attributes, spline_basis
@@ -441,89 +440,6 @@ def _edge_basis(pos, src, dst, width: int, height: int, max_offset: float, kerne
     return _BASIS_CACHE.get(
         pos, src, dst, ("kernel", width, height, max_offset, kernel_size), compute
     )
-
-
-# ---- int32 scatter and per-LUT-row loops of the earlier grouped LUT path: no longer called by
-# `Int8SplineWeights.apply` (runtime/int8_kernels.py replaced them); kept because
-# tests/test_threads.py still tests them. Remove with that test.
-
-
-def _channel_blocks(work: int, c_out: int) -> int:
-    """Output-channel blocks of the int32 scatter: 1 (serial) below the kernels' parallel
-    threshold of ``work`` multiply-adds, else one per thread (at most C_out)."""
-    if work * c_out < kernels.PARALLEL_MIN_MACS:
-        return 1
-    return max(1, min(threads.apply(), c_out))
-
-
-@numba.njit(inline="always")
-def _scatter_block(agg, dst, msgs, o0, o1):  # pragma: no cover - compiled
-    for e in range(dst.shape[0]):
-        d = dst[e]
-        if d < 0:  # padding
-            continue
-        for o in range(o0, o1):
-            agg[d, o] += msgs[e, o]
-
-
-@numba.njit(cache=True, nogil=True)
-def _scatter_serial(agg, dst, msgs):  # pragma: no cover - compiled
-    _scatter_block(agg, dst, msgs, 0, msgs.shape[1])
-
-
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _scatter_parallel(agg, dst, msgs, blocks):  # pragma: no cover - compiled
-    c = msgs.shape[1]
-    for b in numba.prange(blocks):
-        _scatter_block(agg, dst, msgs, b * c // blocks, (b + 1) * c // blocks)
-
-
-def scatter_add_int32(agg, dst, msgs, blocks: int = 1) -> None:
-    """agg[dst[e]] += msgs[e] for dst[e] >= 0 (int32: exact in any order, so any split gives
-    the same bits).
-
-    ``blocks`` > 1: output channels split into that many blocks, one thread each (every thread
-    streams all messages and writes only its channels: no two threads write one element).
-    """
-    if blocks <= 1:
-        _scatter_serial(agg, dst, msgs)
-    else:
-        _scatter_parallel(agg, dst, msgs, blocks)
-
-
-@numba.njit(inline="always")
-def _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, o0, o1):  # pragma: no cover
-    c_in = q.shape[1]
-    for r in rows:
-        for e in range(starts[r], starts[r + 1]):
-            s, d = src[e], dst[e]
-            for c in range(c_in):
-                v = np.int32(q[s, c]) - zp
-                if v != 0:
-                    for o in range(o0, o1):
-                        agg[d, o] += v * np.int32(table[r, c, o])
-
-
-@numba.njit(cache=True, nogil=True)
-def _lut_rows_serial(q, zp, src, dst, starts, rows, table, agg):  # pragma: no cover
-    _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, 0, agg.shape[1])
-
-
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _lut_rows_parallel(q, zp, src, dst, starts, rows, table, agg, blocks):  # pragma: no cover
-    c = agg.shape[1]
-    for b in numba.prange(blocks):
-        _lut_rows_block(q, zp, src, dst, starts, rows, table, agg, b * c // blocks,
-                        (b + 1) * c // blocks)  # fmt: skip
-
-
-def lut_rows_int32(q, zp, src, dst, starts, rows, table, agg, blocks: int = 1) -> None:
-    """agg[dst_e] += (q[src_e] - zp) @ table[r] in int32, for the edges of the LUT rows ``rows``
-    (exact; ``blocks`` > 1: output channels split over threads as in `scatter_add_int32`)."""
-    if blocks <= 1:
-        _lut_rows_serial(q, zp, src, dst, starts, rows, table, agg)
-    else:
-        _lut_rows_parallel(q, zp, src, dst, starts, rows, table, agg, blocks)
 
 
 class Int8Linear:

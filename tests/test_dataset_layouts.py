@@ -27,7 +27,7 @@ import pytest
 from eventad.cli import main
 from eventad.runtime.datasets import detect_layout, split_items
 from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import evaluate_bundle
+from eventad.runtime.evaluate import evaluate_bundle, scored_rows
 from eventad.runtime.readers.npz import write_npz
 
 EVENT_KEEP = 0.02
@@ -194,12 +194,7 @@ def test_rol_folder_is_read_in_place(rol_dir, sims):
 
 
 def _keys(result: dict) -> list:
-    return [
-        (c["clip_id"], tid, t)
-        for c in result["clips"]
-        for tid, tr in c["tracks"].items()
-        for t in tr["t_us"]
-    ]
+    return [(clip, tid, t) for clip, tid, t, _, _ in scored_rows(result)]
 
 
 def test_eval_cli_on_dota_and_rol_folders(tiny_bundle, dota_dir, rol_dir, sims, tmp_path):

@@ -26,7 +26,7 @@ from eventad.cli import main
 from eventad.runtime.clip import read_clip
 from eventad.runtime.engine import EngineOptions, FolderBytes, SerialEngine, error_text
 from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import evaluate_bundle
+from eventad.runtime.evaluate import evaluate_bundle, scored_rows
 
 SCORE_KEYS = ("auc", "ap", "auc_frame", "mtta_s")  # the metrics that do not depend on timing
 EXACT = 1e-12
@@ -89,12 +89,7 @@ def serial(tiny_bundle, dataset):
 
 def _rows(result: dict) -> list:
     """Every scored row: (clip, track, t, score, label), in the result's order."""
-    return [
-        (c["clip_id"], tid, t, s, lab)
-        for c in result["clips"]
-        for tid, tr in c["tracks"].items()
-        for t, s, lab in zip(tr["t_us"], tr["score"], tr["label"], strict=True)
-    ]
+    return list(scored_rows(result))
 
 
 def _same_metrics(a: dict, b: dict) -> None:

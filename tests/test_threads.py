@@ -223,35 +223,6 @@ def test_basis_messages_register_tile_order(c_out):
         np.testing.assert_array_equal(out_f, ref)
 
 
-def test_int8_scatter_and_rows_exact_any_split():
-    """The int8 sums are int32 and exact: equal to an int64 brute force for any channel split."""
-    rng = np.random.default_rng(4)
-    n, n_src, entries, c_in, c_out = 4000, 3000, 81, 19, 16
-    e = 60_000
-    src = rng.integers(0, n_src, e)
-    dst = rng.integers(0, n, e)
-    rows = rng.integers(0, entries, e)
-    order = np.argsort(rows, kind="stable")
-    src, dst, rows = src[order], dst[order], rows[order]
-    starts = np.searchsorted(rows, np.arange(entries + 1)).astype(np.int64)
-    q = rng.integers(0, 256, (n_src, c_in)).astype(np.uint8)
-    table = rng.integers(-127, 128, (entries, c_in, c_out)).astype(np.int8)
-    zp = 128
-    prod = np.einsum("ec,eco->eo", q[src].astype(np.int64) - zp, table[rows].astype(np.int64))
-    ref = np.zeros((n, c_out), np.int64)
-    np.add.at(ref, dst, prod)
-    msgs = prod.astype(np.int32)
-    for blocks in (1, 2, 3, c_out):
-        agg = np.zeros((n, c_out), np.int32)
-        int8.scatter_add_int32(agg, dst, msgs, blocks)
-        np.testing.assert_array_equal(agg, ref)
-        agg = np.zeros((n, c_out), np.int32)
-        int8.lut_rows_int32(
-            q, np.int32(zp), src, dst, starts, np.arange(entries), table, agg, blocks
-        )
-        np.testing.assert_array_equal(agg, ref)
-
-
 def test_int8_lut_conv_same_bits(net):
     """An int8 LUT conv (products, scatter, small rows) at 1 and 2 threads."""
     fw = net.stages[0].conv_a

@@ -118,17 +118,10 @@ class _OpenProbe:
         return lambda index, name, payload: {"open_s": opened, "bundle_open_s": ev.open_s}
 
 
-def _rows(result: dict) -> list:
-    return [
-        (c["clip_id"], tid, t, s, lab)
-        for c in result["clips"]
-        for tid, tr in c["tracks"].items()
-        for t, s, lab in zip(tr["t_us"], tr["score"], tr["label"], strict=True)
-    ]
-
-
 def _identical(a: dict, b: dict) -> bool:
-    if _rows(a) != _rows(b):
+    from eventad.runtime.evaluate import scored_rows
+
+    if list(scored_rows(a)) != list(scored_rows(b)):
         return False
     for k in ("auc", "ap", "auc_frame", "mtta_s"):
         if (a[k] is None) != (b[k] is None):
