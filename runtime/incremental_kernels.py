@@ -11,7 +11,9 @@ tests/test_incremental_gnn.py checks them against those sequences.
   root's key given by the caller (the LUT's root row, or ROOT_KEY = -1 in kernel mode);
 * ``extend_csr``: the same extended form (root first) of a given CSR edge list;
 * ``pair_keys_range`` / ``pair_keys``: stage-1 voxel-pair keys ``vox[src] m + vox[dst]`` of
-  level-0 edges whose ends lie in different voxels;
+  level-0 edges whose ends lie in different voxels (with ``pair_slots``, the definitional form
+  that the fused ``pair_slots_range`` / ``pair_slots_of`` below replace in the runtime; kept as
+  the tests' reference);
 * ``pair_slots`` / ``slot_pairs``: a voxel pair's slot in the count table [m, NB] indexed by
   destination voxel and the source's offset from it (an edge joins pixels at most the search
   radius apart, so NB is small: 50 for tiny, the table fits in L2 where an m x m one did not);
