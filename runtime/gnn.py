@@ -22,7 +22,13 @@ from eventad.runtime import int8
 from eventad.runtime.detection import dense_cells, dense_map
 from eventad.runtime.errors import InputError
 from eventad.runtime.graph import GraphParams, build_event_graph
-from eventad.runtime.kernels import basis_messages, csr_lut_terms, csr_messages, dst_csr
+from eventad.runtime.kernels import (
+    basis_messages,
+    csr_lut_terms,
+    csr_messages,
+    dst_csr,
+    linear_rows,
+)
 from eventad.runtime.pooling import PoolResult, event_positions, grid_pool, reduce_features
 from eventad.runtime.sampling import sample_nodes
 from eventad.runtime.spline import edge_attributes, spline_basis
@@ -241,7 +247,7 @@ def spline_conv(
     if not isinstance(w, SplineWeights):  # int8 layer (runtime/int8.py) computes itself
         return w.apply(x, pos, src, dst, width, height)
     n = x.shape[0]
-    out = np.ascontiguousarray(x @ w.root + w.bias, dtype=np.float32)
+    out = linear_rows(x, w.root, w.bias)
     if src.shape[0] == 0:
         return out
     if terms is None:
@@ -259,9 +265,17 @@ def spline_conv(
         c_out = w.root.shape[1]
         kk = w.table.shape[0]
         table = w.table.transpose(1, 0, 2).reshape(x.shape[1], kk * c_out)
-        z = np.ascontiguousarray(x @ table, dtype=np.float32).reshape(n * kk, c_out)
+        z = linear_rows(x, table).reshape(n * kk, c_out)
         basis_messages(z, terms.src, terms.index, terms.weight, terms.ptr, kk, out)
     return out
+
+
+def linear(x: np.ndarray, weight) -> np.ndarray:
+    """x @ weight: float32 weights by `kernels.linear_rows` (the same bits for any thread count),
+    an int8 layer (runtime/int8.py ``Int8Linear``) by its own kernel."""
+    if isinstance(weight, np.ndarray):
+        return linear_rows(x, weight)
+    return x @ weight
 
 
 def _relu(a: np.ndarray) -> np.ndarray:
@@ -404,7 +418,7 @@ class GraphNetwork:
             h = _relu(spline_conv(xin, pos, src, dst, st.conv_a, w_, h_, terms))
             out = _relu(
                 spline_conv(h, pos, src, dst, st.conv_b, w_, h_, terms)
-                + xin @ st.skip_weight
+                + linear(xin, st.skip_weight)
                 + st.skip_bias
             ).astype(np.float32)
             outputs.append(GraphState(pos, out, src, dst, g.pos_norm, g.batch))

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.gnn import GraphNetwork, StageGraph, spline_conv
+from eventad.runtime.gnn import GraphNetwork, StageGraph, linear, spline_conv
 from eventad.runtime.incremental_gnn import NO_FRAME, IncrementalGNN, MacCounter, UpdateStats
 from eventad.runtime.incremental_graph import IncrementalEventGraph
 from eventad.runtime.pooling import reduce_features
@@ -95,7 +95,9 @@ def reference_forward(
         xin = np.concatenate([x, g.pos_norm[:, :2]], axis=1)
         h = np.maximum(spline_conv(xin, pos, src, dst, st.conv_a, w_, h_), 0.0)
         out = np.maximum(
-            spline_conv(h, pos, src, dst, st.conv_b, w_, h_) + xin @ st.skip_weight + st.skip_bias,
+            spline_conv(h, pos, src, dst, st.conv_b, w_, h_)
+            + linear(xin, st.skip_weight)
+            + st.skip_bias,
             0.0,
         ).astype(np.float32)
         results.append(StageResult(pos, src, dst, h, out))

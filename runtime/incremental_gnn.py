@@ -75,6 +75,7 @@ from eventad.runtime.errors import InputError
 from eventad.runtime.gnn import GraphNetwork, GraphOutput, GraphState, SplineWeights
 from eventad.runtime.incremental_graph import IncrementalEventGraph
 from eventad.runtime.kernels import csr_messages as _csr_messages
+from eventad.runtime.kernels import linear_rows as _linear_rows
 from eventad.runtime.pooling import (
     POS_EPS,
     grid_ids,
@@ -287,28 +288,6 @@ class _Conv:
         _csr_messages(feats, src_ext, widx, ptr_ext, table, out)
         self.seconds += time.perf_counter() - t0
         return out
-
-
-def _linear_rows(
-    x: np.ndarray, weight: np.ndarray, bias: np.ndarray, rows: np.ndarray | None = None
-) -> np.ndarray:
-    """x[rows] @ weight + bias with the row kernel (no BLAS threads); float32 [N, C_out].
-
-    ``rows`` (default: every row of ``x``) are read in place by the kernel, one message per
-    output row, so the result is that of gathering them first, bit for bit."""
-    n = x.shape[0] if rows is None else rows.shape[0]
-    out = np.empty((n, weight.shape[1]), np.float32)
-    out[:] = bias
-    if n:
-        _csr_messages(
-            np.ascontiguousarray(x, np.float32),
-            np.arange(n, dtype=np.int64) if rows is None else np.asarray(rows, np.int64),
-            np.zeros(n, np.int64),
-            np.arange(n + 1, dtype=np.int64),
-            np.ascontiguousarray(weight, np.float32)[None],
-            out,
-        )
-    return out
 
 
 class _PooledLevel:

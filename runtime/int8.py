@@ -26,10 +26,12 @@ The root term is dequantised with its own scales; the bias stays float32. ``x @ 
 (the skip) is the same kernel with no edges and no bias: float32(int32 product) s_x s_w.
 
 Mode "kernel"'s product is int8_kernels.integer_product on VNNI hosts (when (kk + 1) C_out is a
-multiple of 16), else onnxruntime's ``MatMulInteger`` (uint8 x int8 -> int32; VNNI kernels on
-x86) through one tiny model encoded here without the ``onnx`` package (the runtime does not
-depend on it). At first use a probe with extreme codes checks it is exact (AVX2 CPUs without
-VNNI can saturate 16-bit pair sums); if not, an exact float32/float64 BLAS product is used.
+multiple of 16), else onnxruntime's ``MatMulInteger`` through one tiny model encoded here without
+the ``onnx`` package (the runtime does not depend on it), in the host's integer form
+(runtime/host.py): uint8 x int8 on VNNI and non-x86 hosts, uint8 x uint8 (weights + 128, zero
+point 128) on x86 without VNNI, where onnxruntime's u8 x s8 kernel saturates 16-bit pair sums.
+At first use a probe with extreme codes checks the product is exact; if not, an exact
+float32/float64 BLAS product is used.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime import int8_kernels
+from eventad.runtime import host, int8_kernels
 from eventad.runtime.kernels import basis_messages, dst_csr
 from eventad.runtime.qdq_cpu import varint
 from eventad.runtime.spline import edge_attributes, spline_basis
@@ -156,19 +158,27 @@ def _value_info(name: str, elem_type: int, dims: tuple[int | str, ...]) -> bytes
     return _str_field(1, name) + _len_field(2, _len_field(1, tensor))
 
 
-def matmul_integer_model() -> bytes:
-    """ONNX ModelProto bytes: Y int32 [M, N] = MatMulInteger(A uint8 [M, K], B int8 [K, N], a_zp).
+def matmul_integer_model(form: str = "u8s8") -> bytes:
+    """ONNX ModelProto bytes: Y int32 [M, N] = MatMulInteger(A uint8 [M, K], B [K, N], a_zp[, b_zp]).
 
+    ``form`` "u8s8": B int8, no b zero point (3 inputs); "u8u8": B uint8 with a uint8 scalar
+    input ``b_zero_point`` (runtime/host.py says which form is exact on which host).
     Field numbers from onnx.proto (ModelProto: ir_version 1, graph 7, opset_import 8;
     GraphProto: node 1, name 2, input 11, output 12; NodeProto: input 1, output 2, name 3,
     op_type 4). Element types: UINT8 2, INT8 3, INT32 6. Opset 13, IR version 7.
     """
-    node = b"".join(_str_field(1, s) for s in ("A", "B", "a_zero_point"))
+    if form not in ("u8s8", "u8u8"):
+        raise ValueError(f"integer form {form!r}; expected u8s8 or u8u8")
+    names = ("A", "B", "a_zero_point", "b_zero_point")[: 3 if form == "u8s8" else 4]
+    b_type = 3 if form == "u8s8" else 2
+    node = b"".join(_str_field(1, s) for s in names)
     node += _str_field(2, "Y") + _str_field(3, "mmi") + _str_field(4, "MatMulInteger")
     graph = _len_field(1, node) + _str_field(2, "eventad_int8_matmul")
     graph += _len_field(11, _value_info("A", 2, ("M", "K")))
-    graph += _len_field(11, _value_info("B", 3, ("K", "N")))
+    graph += _len_field(11, _value_info("B", b_type, ("K", "N")))
     graph += _len_field(11, _value_info("a_zero_point", 2, ()))
+    if form == "u8u8":
+        graph += _len_field(11, _value_info("b_zero_point", 2, ()))
     graph += _len_field(12, _value_info("Y", 6, ("M", "N")))
     opset = _str_field(1, "") + _int_field(2, 13)
     return _int_field(1, 7) + _str_field(2, "eventad") + _len_field(7, graph) + _len_field(8, opset)
@@ -187,22 +197,31 @@ def matmul_reference(a_codes: np.ndarray, b: np.ndarray, zero_point: int) -> np.
 
 
 class IntegerMatmul:
-    """(codes - zero_point) @ w_q in int32: onnxruntime MatMulInteger if exact here, else BLAS."""
+    """(codes - zero_point) @ w_q in int32: onnxruntime MatMulInteger if exact here, else BLAS.
 
-    def __init__(self, engine: str = "auto", threads: int | None = None) -> None:
+    ``engine``: "auto" (onnxruntime in the host's integer form if a probe with extreme codes
+    is exact, else numpy), "onnxruntime" (forced, no probe) or "numpy" (`matmul_reference`).
+    ``form``: "u8s8" (int8 weights as they are) or "u8u8" (weights + 128 as uint8 with zero
+    point 128: the same integers, onnxruntime's U8U8 kernels); None: `host.integer_form()`.
+    """
+
+    def __init__(
+        self, engine: str = "auto", threads: int | None = None, form: str | None = None
+    ) -> None:
         if engine not in ("auto", "onnxruntime", "numpy"):
             raise ValueError(f"engine {engine!r}; expected auto, onnxruntime or numpy")
         self._session = None
         self.engine = "numpy"
+        self.form = host.integer_form(form)
         if engine != "numpy":
-            self._session = self._make_session(threads)
+            self._session = self._make_session(threads, self.form)
             if engine == "onnxruntime" or self._probe_exact():
                 self.engine = "onnxruntime"
             else:
                 self._session = None
 
     @staticmethod
-    def _make_session(threads: int | None):
+    def _make_session(threads: int | None, form: str):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -213,12 +232,15 @@ class IntegerMatmul:
         # the same cores, and spinning onnxruntime workers steal their time (measured:
         # docs/quantize.md, "CPU int8 graph kernel").
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(matmul_integer_model(), so, providers=["CPUExecutionProvider"])
+        model = matmul_integer_model(form)
+        return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
 
     def _run(self, a: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
-        return self._session.run(
-            None, {"A": a, "B": b, "a_zero_point": np.array(zero_point, np.uint8)}
-        )[0]
+        feeds = {"A": a, "B": b, "a_zero_point": np.array(zero_point, np.uint8)}
+        if self.form == "u8u8":  # the same integers: (b + 128) - 128
+            feeds["B"] = (b.view(np.uint8) ^ np.uint8(SYMMETRIC_ZERO_POINT)).astype(np.uint8)
+            feeds["b_zero_point"] = np.array(SYMMETRIC_ZERO_POINT, np.uint8)
+        return self._session.run(None, feeds)[0]
 
     def _probe_exact(self) -> bool:
         """Extreme codes (0 and 255 against -127 and 127) must give the exact product."""

@@ -23,8 +23,10 @@ the thread count or the serial / parallel build):
   with the tile in bench/bench_kernels.py, 2.2-2.7x inside the async run (docs/threads.md).
 * other C_out (generic numba loop, `_row_generic`): C_out <= ``NARROW_COUT``: two partial sums a_0
   (even c) and a_1 (odd c), out[i, o] += a_0 + a_1, zero inputs not skipped; wider: one partial
-  sum over (edge, channel) in order, zero inputs skipped (exact: 0 x w = 0 adds nothing). FMA
-  contraction allowed, no reassociation.
+  sum over (edge, channel) in order, zero inputs skipped (exact: 0 x w = 0 adds nothing). No FMA
+  contraction and no reassociation: each term is a product rounded to float32, then added, so
+  the bits cannot depend on whether LLVM vectorises or fuses a loop in one build and not in
+  another (the serial and the parallel kernels are separate builds).
 
 Summation order of ``basis_messages`` (per output element): with 4 basis terms per edge and
 C_out a multiple of 16, tiles of W = 64 / 32 / 16 channels (the largest dividing C_out) with 4
@@ -48,9 +50,10 @@ from numba.extending import intrinsic
 
 from eventad.runtime import threads
 
-# Not "reassoc": the compiler may not reorder a sum, so serial and parallel builds of the same
-# row function give the same bits. "contract" lets a * b + c become one FMA.
-FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
+# Only flags that change no result for finite inputs: no "reassoc" (reordered sums), no
+# "contract" (a * b + c fused where LLVM chooses, which may differ between the serial and the
+# parallel build), no "nsz"/"arcp". The FMAs that the tiles want are explicit llvm.fma calls.
+FASTMATH = {"nnan", "ninf"}
 NARROW_COUT = 16  # generic loop, C_out at or below: two accumulators, no zero skip
 PARALLEL_MIN_MACS = 1 << 24  # below: the serial kernel (~2-4 ms of work; docs/threads.md)
 LANES = 16  # float32 lanes of one vector accumulator (<16 x float>: one zmm or two ymm)
@@ -292,6 +295,35 @@ def csr_messages(feats, src, widx, ptr, table, out) -> None:
         csr_messages_parallel(feats, src, widx, ptr, table, dst, bounds)
     if dst is not out:
         out[...] = dst
+
+
+def linear_rows(
+    x: np.ndarray,
+    weight: np.ndarray,
+    bias: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
+) -> np.ndarray:
+    """x[rows] @ weight + bias, float32 [N, C_out], by the row kernel of `csr_messages`.
+
+    x float32 [N_x, C_in], weight [C_in, C_out], bias [C_out] (None: zero), rows int [N]
+    (None: every row of x; read in place, the same bits as gathering them first). One message
+    per output row: out = bias, then out[i] += the row's tiled sum (module docstring), so the
+    bits are the same for any thread count and any host. (numpy's BLAS is not: OpenBLAS picks
+    a different kernel and summation order at 1 and at 2 threads; docs/threads.md.)
+    """
+    n = x.shape[0] if rows is None else rows.shape[0]
+    out = np.empty((n, weight.shape[1]), np.float32)
+    out[:] = 0.0 if bias is None else bias
+    if n:
+        csr_messages(
+            np.ascontiguousarray(x, np.float32),
+            np.arange(n, dtype=np.int64) if rows is None else np.asarray(rows, np.int64),
+            np.zeros(n, np.int64),
+            np.arange(n + 1, dtype=np.int64),
+            np.ascontiguousarray(weight, np.float32)[None],
+            out,
+        )
+    return out
 
 
 BASIS_WIDTHS = (64, 32, 16)  # `basis_messages` tile widths (C_out multiple), 4 partials each

@@ -163,6 +163,8 @@ class RewriteReport:
     checked_values: int = 0  # dequantized grid points compared (256 per zero point)
     relu_folded: int = 0  # DQ -> Relu -> Q chains run as Clip on the uint8 codes
     maxpool_on_codes: int = 0  # DQ -> MaxPool -> Q run as Cast -> float MaxPool -> Cast
+    weights_rewritten: int = 0  # weight DQs moved to uint8 (w + 128, zero point + 128)
+    weights_skipped: dict[str, str] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {
@@ -173,6 +175,8 @@ class RewriteReport:
             "checked_values": self.checked_values,
             "relu_folded": self.relu_folded,
             "maxpool_on_codes": self.maxpool_on_codes,
+            "weights_rewritten": self.weights_rewritten,
+            "weights_skipped": dict(self.weights_skipped),
         }
 
 
@@ -197,14 +201,20 @@ def _is_op(node: list[_Field], op: str) -> bool:
     return _first_string(node, 4) == op and _first_string(node, 7) in ("", "ai.onnx")
 
 
-def rewrite_activation_qdq(model: bytes, fold: bool = True) -> tuple[bytes, RewriteReport]:
+def rewrite_activation_qdq(
+    model: bytes, fold: bool = True, weights_uint8: bool = False
+) -> tuple[bytes, RewriteReport]:
     """``model`` (ModelProto bytes) with its activation Q/DQ pairs moved from int8 to uint8
     (zero point + 128; see the module doc). Returns the input object itself when nothing
     changes. Q nodes are left alone (``report.skipped``) when their zero point is absent, not an
     int8 initializer, or when their output feeds anything but DequantizeLinear or is a graph
     output. ``fold``: also run DQ -> Relu -> Q and DQ -> MaxPool -> Q chains whose Q and DQ
     share scale and zero point on the uint8 codes, and Relu -> Q as Q -> Clip
-    (`_fold_code_ops`: Clip(q, z', 255), Cast -> float MaxPool -> Cast), all exact."""
+    (`_fold_code_ops`: Clip(q, z', 255), Cast -> float MaxPool -> Cast), all exact.
+    ``weights_uint8``: also move every weight (DequantizeLinear of an int8 initializer with an
+    int8 zero-point initializer) to uint8, w + 128 with zero point z + 128 (`_rewrite_weights`):
+    the same values, and onnxruntime then runs its U8U8 integer kernels (runtime/host.py says
+    on which hosts that is the exact form)."""
     report = RewriteReport()
     if b"QuantizeLinear" not in model:
         return model, report
@@ -267,16 +277,20 @@ def rewrite_activation_qdq(model: bytes, fold: bool = True) -> tuple[bytes, Rewr
         report.dequantize_rewritten += len(dqs)
         report.rewritten.append(label)
         retyped.add(y)
-    if not report.rewritten:
+    if not report.rewritten and not weights_uint8:
         return model, report
     removed: set[int] = set()
     gone: set[str] = set()  # tensors that no longer exist (their value_info is dropped)
-    if fold:
+    if fold and report.rewritten:
         removed, gone, pooled, relu_q = _fold_code_ops(
             nodes, changed_nodes, inits, retyped, consumers, new_inits
         )
         report.relu_folded = len(removed) // 2 + len(relu_q)
         report.maxpool_on_codes = len(pooled)
+    if weights_uint8:
+        _rewrite_weights(nodes, changed_nodes, inits, new_inits, replaced, report)
+    if not report.rewritten and not report.weights_rewritten:
+        return model, report
     # replaced zero points still referenced by a node that was not rewritten are kept
     still_used = {
         name
@@ -284,7 +298,7 @@ def rewrite_activation_qdq(model: bytes, fold: bool = True) -> tuple[bytes, Rewr
         if k not in removed
         for name in _strings(changed_nodes.get(k, nd), 1)
         if name in inits
-    }
+    } | {_first_string(parse_message(v), 1) for n, wt, v in graph if n == 11 and wt == 2}
     init_at = {k: f for k, f in inits.values()}
     new_graph: list[_Field] = []
     for k, (n, wt, v) in enumerate(graph):
@@ -305,6 +319,47 @@ def rewrite_activation_qdq(model: bytes, fold: bool = True) -> tuple[bytes, Rewr
     new_graph[first_init:first_init] = [(5, 2, b) for b in new_inits.values()]
     top[gi] = (7, 2, encode_message(new_graph))
     return encode_message(top), report
+
+
+def _rewrite_weights(nodes, changed_nodes, inits, new_inits, replaced, report) -> None:
+    """Point every weight DequantizeLinear (input 0 an int8 initializer, input 2 an int8 zero
+    point initializer) at uint8 twins ``<w>_u8`` = w + 128 and ``<z>_u8`` = z + 128.
+
+    Exact: (w + 128) - (z + 128) = w - z for every code, and the zero-point pair is checked
+    over all 256 codes (`check_same_grid`). A weight shared by several DQs gets one twin; the
+    int8 original goes when nothing else reads it. Edits ``changed_nodes``, ``new_inits``,
+    ``replaced`` and ``report``.
+    """
+    for k, nd in nodes.items():
+        fields = changed_nodes.get(k, nd)
+        if not _is_op(fields, "DequantizeLinear"):
+            continue
+        ins = _strings(fields, 1)
+        if ins[0] not in inits:
+            continue  # an activation
+        label = _first_string(fields, 3) or _first_string(fields, 2)
+        w = _tensor_int_values(inits[ins[0]][1])
+        if w is None or w[0] != INT8:
+            continue  # float or already uint8
+        z = _tensor_int_values(inits[ins[2]][1]) if len(ins) > 2 and ins[2] in inits else None
+        if z is None or z[0] != INT8:
+            report.weights_skipped[label] = "zero point absent or not an int8 initializer"
+            continue
+        names = []
+        for name, values in ((ins[0], w[1]), (ins[2], z[1])):
+            twin = f"{name}_u8"
+            if twin not in new_inits:
+                if name == ins[2]:
+                    report.checked_values += check_same_grid(values, values + SHIFT)
+                new_inits[twin] = _uint8_tensor(inits[name][1], twin, values + SHIFT)
+            replaced.add(name)
+            names.append(twin)
+        at = [i for i, (n, wt, _) in enumerate(fields) if n == 1 and wt == 2]
+        fields = list(fields)
+        fields[at[0]] = (1, 2, names[0].encode())
+        fields[at[2]] = (1, 2, names[1].encode())
+        changed_nodes[k] = fields
+        report.weights_rewritten += 1
 
 
 def _float_values(fields: list[_Field]) -> np.ndarray | None:

@@ -10,8 +10,11 @@ the first provider in the session's list that supports it.
 CPU QDQ rewrite: when the first provider used is the CPU one, an int8 QDQ file (TensorRT's
 symmetric int8 activations, as `eventad quantize` writes it) is rewritten in memory to uint8
 activations with zero point z + 128 (runtime/qdq_cpu.py: the same grid, dequantized values
-identical), which lets onnxruntime's x86/Arm integer kernels (uint8 x int8) run it. The file on
-disk is unchanged. ``cpu_qdq_rewrite=False`` (or ``EVENTAD_CPU_QDQ_REWRITE=0``) turns it off.
+identical), which lets onnxruntime's x86/Arm integer kernels run it. On hosts whose u8 x s8
+kernels are not exact (x86-64 without VNNI: runtime/host.py) the weights move to uint8 too
+(w + 128, zero point 128), so onnxruntime runs its exact U8U8 kernels; ``integer_form``
+(or ``EVENTAD_INT8_FORM``) forces either form. The file on disk is unchanged.
+``cpu_qdq_rewrite=False`` (or ``EVENTAD_CPU_QDQ_REWRITE=0``) turns it off.
 """
 
 from __future__ import annotations
@@ -158,6 +161,7 @@ class SessionInfo:
     providers: tuple[str, ...]
     rewrite: dict | None = None
     notes: list[str] = field(default_factory=list)
+    integer_form: str | None = None  # "u8s8" / "u8u8" when the CPU rewrite ran
 
 
 def cpu_rewrite_enabled(flag: bool | None = None) -> bool:
@@ -178,6 +182,7 @@ def create_session(
     providers: str | Sequence[str] | ProviderChoice | None = None,
     cpu_qdq_rewrite: bool | None = None,
     optimize: bool = True,
+    integer_form: str | None = None,
 ):
     """An ``onnxruntime.InferenceSession`` for ``model`` (a path or ModelProto bytes).
 
@@ -185,10 +190,12 @@ def create_session(
     `resolve_providers` or a ProviderChoice (None: `default_providers()`). ``cpu_qdq_rewrite``
     (None: on unless EVENTAD_CPU_QDQ_REWRITE=0): on the CPU provider, rewrite symmetric int8
     activation Q/DQ to uint8 in memory. ``optimize=False`` disables graph optimisations (the
-    rewrite's exactness test). The session carries ``eventad_info`` (SessionInfo).
+    rewrite's exactness test). ``integer_form`` ("u8s8" | "u8u8"; None: `host.integer_form()`):
+    the rewrite's weight form. The session carries ``eventad_info`` (SessionInfo).
     """
     import onnxruntime as ort
 
+    from eventad.runtime.host import integer_form as choose_form
     from eventad.runtime.qdq_cpu import rewrite_activation_qdq
 
     choice = (
@@ -212,13 +219,20 @@ def create_session(
     info = SessionInfo(source, choice.used)
     if choice.primary == CPU and _rewrite_enabled(cpu_qdq_rewrite):
         data = payload if isinstance(payload, bytes) else Path(payload).read_bytes()
-        new, report = rewrite_activation_qdq(data)
-        if report.rewritten:
+        form = choose_form(integer_form)
+        new, report = rewrite_activation_qdq(data, weights_uint8=form == "u8u8")
+        if report.rewritten or report.weights_rewritten:
             payload = new
             info.rewrite = report.as_dict()
+            info.integer_form = form
+            weights = (
+                f", {report.weights_rewritten} weights as uint8 (+ 128, U8U8 kernels)"
+                if report.weights_rewritten
+                else ""
+            )
             info.notes.append(
                 f"{source}: {len(report.rewritten)} activation Q/DQ pairs run as uint8 "
-                "(zero point + 128, same values) on the CPU provider"
+                f"(zero point + 128, same values){weights} on the CPU provider"
             )
     sess = ort.InferenceSession(payload, so, providers=list(choice.used))
     sess.eventad_info = info

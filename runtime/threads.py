@@ -6,12 +6,15 @@
 rows) call ``apply()`` first: ``numba.set_num_threads`` is per calling thread, so a worker
 thread that runs graph work gets the process-wide count too, not numba's default.
 
-The same count limits numpy's BLAS (``xin @ skip_weight`` of the batch runtime, the dense peak
-of the benchmarks) through threadpoolctl: BLAS pools start when numpy is imported, so an
-environment variable set later (``OPENBLAS_NUM_THREADS``) would not reach them.
+The same count limits numpy's BLAS (the dense peak of the benchmarks, float64 object pooling)
+through threadpoolctl: BLAS pools start when numpy is imported, so an environment variable set
+later (``OPENBLAS_NUM_THREADS``) would not reach them.
 
 Results do not depend on the count: every output row is written by one thread, which sums its
-edges in a fixed order (tests/test_threads.py checks bitwise equality for 1 and 2 threads).
+edges in a fixed order (tests/test_threads.py checks bitwise equality for 1 and 2 threads). The
+graph's dense products (root, skip, mode "kernel"'s x @ [K_0 | ...]) therefore go through the
+same row kernel (`kernels.linear_rows`), not BLAS: OpenBLAS sums in a different order at 1 and
+at 2 threads (measured on AVX2: 12 % of the batch runtime's stage-1 features differed).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import pytest
 
 from eventad.export.exporter import synthetic_window
 from eventad.quantize.graph_int8 import graph_layer_names, observed_network, quantize_graph
-from eventad.runtime import int8
+from eventad.runtime import host, int8
 from eventad.runtime.bundle import load_bundle
 from eventad.runtime.gnn import GraphNetwork, SplineWeights, spline_conv
 from tests.tolerance import EPS32, f32_dot_bound
@@ -31,30 +31,47 @@ def _fmaps(cfg, rng):
 # ---- integer product ---------------------------------------------------------------------
 
 
-def test_matmul_model_is_valid_onnx():
-    model = onnx.load_model_from_string(int8.matmul_integer_model())
+@pytest.mark.parametrize("form", ["u8s8", "u8u8"])
+def test_matmul_model_is_valid_onnx(form):
+    model = onnx.load_model_from_string(int8.matmul_integer_model(form))
     onnx.checker.check_model(model, full_check=True)
     node = model.graph.node[0]
     assert node.op_type == "MatMulInteger"
-    assert [i.type.tensor_type.elem_type for i in model.graph.input] == [
-        onnx.TensorProto.UINT8,
-        onnx.TensorProto.INT8,
-        onnx.TensorProto.UINT8,
-    ]
+    u8, s8 = onnx.TensorProto.UINT8, onnx.TensorProto.INT8
+    expected = [u8, s8, u8] if form == "u8s8" else [u8, u8, u8, u8]
+    assert [i.type.tensor_type.elem_type for i in model.graph.input] == expected
+    assert list(node.input) == [i.name for i in model.graph.input]
     assert model.graph.output[0].type.tensor_type.elem_type == onnx.TensorProto.INT32
 
 
-@pytest.mark.parametrize("engine", ["onnxruntime", "numpy"])
+@pytest.mark.parametrize(
+    ("engine", "form"), [("onnxruntime", "u8s8"), ("onnxruntime", "u8u8"), ("numpy", None)]
+)
 @pytest.mark.parametrize("zp", [0, 128, 37])
-def test_integer_matmul_is_exact(engine, zp):
+def test_integer_matmul_is_exact(engine, form, zp):
+    """Each forced path against an int64 reference, full-range codes (u8s8 only where the
+    host's u8 x s8 kernels are exact: runtime/host.py; u8u8 and numpy on every host)."""
+    if form == "u8s8" and host.host_cpu().native_integer_form() != "u8s8":
+        pytest.skip("onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/host.py)")
     rng = np.random.default_rng(zp)
     a = rng.integers(0, 256, (57, 130)).astype(np.uint8)
     b = rng.integers(-127, 128, (130, 45)).astype(np.int8)
     ref = (a.astype(np.int64) - zp) @ b.astype(np.int64)
-    got = int8.IntegerMatmul(engine)(a, b, zp)
-    assert got.dtype == np.int32
+    mm = int8.IntegerMatmul(engine, form=form)
+    got = mm(a, b, zp)
+    assert got.dtype == np.int32 and mm.engine == engine
     np.testing.assert_array_equal(got, ref)
-    assert int8.IntegerMatmul(engine)(a[:0], b, zp).shape == (0, 45)
+    assert mm(a[:0], b, zp).shape == (0, 45)
+
+
+def test_integer_matmul_form_follows_the_host_and_the_environment(monkeypatch):
+    monkeypatch.delenv(host.FORM_ENV, raising=False)
+    assert int8.IntegerMatmul("numpy").form == host.host_cpu().native_integer_form()
+    monkeypatch.setenv(host.FORM_ENV, "u8u8")
+    assert int8.IntegerMatmul("numpy").form == "u8u8"
+    monkeypatch.setenv(host.FORM_ENV, "s8s8")
+    with pytest.raises(ValueError, match="EVENTAD_INT8_FORM 's8s8'"):
+        int8.IntegerMatmul("numpy")
 
 
 def test_process_engine_is_probed_exact():

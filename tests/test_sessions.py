@@ -178,17 +178,50 @@ def test_dequantized_values_identical_on_every_code(s8_path):
         check_same_grid(np.array([0]), np.array([127]))  # a wrong shift is caught
 
 
-def test_outputs_exact_without_optimisations_and_within_a_step_with(s8_path):
+def test_weights_rewrite_moves_every_weight_to_uint8_with_the_same_integers(s8_path):
+    data = s8_path.read_bytes()
+    new, report = rewrite_activation_qdq(data, fold=False, weights_uint8=True)
+    old_m, new_m = onnx.load_from_string(data), onnx.load_from_string(new)
+    onnx.checker.check_model(new_m, full_check=True)
+    old_i, new_i = _zero_points(old_m), _zero_points(new_m)
+    weights = 0
+    for a, b in zip(old_m.graph.node, new_m.graph.node, strict=True):
+        if a.op_type != "DequantizeLinear" or a.input[0] not in old_i:
+            continue
+        wa, wb = (numpy_helper.to_array(i[n.input[0]]) for i, n in ((old_i, a), (new_i, b)))
+        za, zb = (numpy_helper.to_array(i[n.input[2]]) for i, n in ((old_i, a), (new_i, b)))
+        if wa.dtype != np.int8:  # int32 biases stay
+            assert b.input[0] == a.input[0]
+            continue
+        weights += 1
+        assert wb.dtype == np.uint8 and zb.dtype == np.uint8 and wb.shape == wa.shape
+        # the same integers w - z: both shifted by 128 (zero points per channel or scalar)
+        np.testing.assert_array_equal(wb.astype(int) - 128, wa.astype(int))
+        np.testing.assert_array_equal(zb.astype(int) - 128, za.astype(int))
+        assert a.input[0] not in new_i  # the int8 original is gone
+    assert weights == report.weights_rewritten > 0 and not report.weights_skipped
+
+
+@pytest.mark.parametrize("form", ["u8s8", "u8u8"])
+def test_outputs_exact_without_optimisations_and_within_a_step_with(s8_path, form):
+    """Unoptimised, the rewritten file runs the same float ops on identical values as the
+    original: equal bits. Optimised, onnxruntime fuses Q/DQ into integer kernels; exact integer
+    sums leave only the rounding of one requantization: within one step of each output's grid
+    (its scale s_out) of the unoptimised reference. u8s8 only where the host's u8 x s8 kernels
+    are exact (runtime/host.py); u8u8 on every host."""
+    from eventad.runtime.host import host_cpu
+
+    if form == "u8s8" and host_cpu().native_integer_form() != "u8s8":
+        pytest.skip("onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/host.py)")
     feeds = _inputs(3)
     ref = create_session(s8_path, cpu_qdq_rewrite=False, optimize=False)
-    new = create_session(s8_path, optimize=False)
-    assert session_info(new).rewrite is not None and session_info(ref).rewrite is None
+    new = create_session(s8_path, optimize=False, integer_form=form)
+    info = session_info(new)
+    assert info.rewrite is not None and session_info(ref).rewrite is None
+    assert info.integer_form == form and (info.rewrite["weights_rewritten"] > 0) == (form == "u8u8")
     for f in feeds:
         for a, b in zip(ref.run(None, f), new.run(None, f), strict=True):
             np.testing.assert_array_equal(a, b)  # same float ops on identical values
-    # optimised: onnxruntime fuses Q/DQ into integer kernels differently for int8 and uint8;
-    # both compute on the same grid, so outputs agree to within one step of the output's
-    # quantization grid (its scale s_out), the rounding of one requantization
     m = onnx.load(s8_path)
     inits = _zero_points(m)
     step = {}
@@ -196,11 +229,19 @@ def test_outputs_exact_without_optimisations_and_within_a_step_with(s8_path):
         if node.op_type == "DequantizeLinear" and node.output[0] in ("y", "z"):
             step[node.output[0]] = float(numpy_helper.to_array(inits[node.input[1]]))
     names = [o.name for o in ref.get_outputs()]
-    opt_ref = create_session(s8_path, cpu_qdq_rewrite=False)
-    opt_new = create_session(s8_path)
+    opt_new = create_session(s8_path, integer_form=form)
     for f in feeds:
-        for name, a, b in zip(names, opt_ref.run(None, f), opt_new.run(None, f), strict=True):
+        for name, a, b in zip(names, ref.run(None, f), opt_new.run(None, f), strict=True):
             assert np.abs(a - b).max() <= step[name] * (1 + 1e-6), name
+
+
+def test_host_form_is_the_default(s8_path, monkeypatch):
+    from eventad.runtime.host import FORM_ENV, host_cpu
+
+    monkeypatch.delenv(FORM_ENV, raising=False)
+    assert session_info(create_session(s8_path)).integer_form == host_cpu().native_integer_form()
+    monkeypatch.setenv(FORM_ENV, "u8u8")
+    assert session_info(create_session(s8_path)).integer_form == "u8u8"
 
 
 def test_rewritten_outputs_identical_across_thread_counts(s8_path):
