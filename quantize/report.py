@@ -18,6 +18,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from eventad.runtime.host import integer_form
+
 REPORT_JSON = "quant_report.json"
 REPORT_MD = "quant_report.md"
 CPU_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8", "avx512f", "avx2")
@@ -42,6 +44,8 @@ def cpu_features() -> dict[str, Any]:
     out: dict[str, Any] = {"model": model.group(1).strip() if model else None, "source": source}
     out.update({f: f in flags for f in CPU_FLAGS})
     out["vnni"] = bool(out["avx512_vnni"] or out["avx_vnni"])
+    # onnxruntime's integer form on this host (runtime/host.py: u8u8 where u8s8 saturates)
+    out["integer_form"] = integer_form()
     return out
 
 
@@ -143,7 +147,8 @@ def format_markdown(r: Mapping[str, Any]) -> str:
     lines += [
         "",
         f"CPU: {cpu['model']}; AVX-512 VNNI: {'yes' if cpu['avx512_vnni'] else 'no'}, "
-        f"AVX-VNNI: {'yes' if cpu['avx_vnni'] else 'no'} (from {cpu['source']}).",
+        f"AVX-VNNI: {'yes' if cpu['avx_vnni'] else 'no'} (from {cpu['source']}); "
+        f"onnxruntime integer form: {cpu.get('integer_form', 'u8s8')}.",
         "",
     ]
     lines += [
