@@ -91,12 +91,10 @@ def _csr_inputs(rng, c_out: int, n: int = 24, c_in: int = 9):
 
 def _float_kernels(rng) -> None:
     """csr_messages (tiles 64/32/16 and the generic row) and basis_messages (float and int32 z),
-    serial and parallel, on small inputs."""
+    on small inputs (the prange kernels inline the same row functions)."""
     for c_out in (64, 32, 16, 5):
         args = _csr_inputs(rng, c_out)
         kernels.csr_messages_serial(*args, 0, args[3].shape[0] - 1)
-        n = args[3].shape[0] - 1
-        kernels.csr_messages_parallel(*args, np.array([0, n // 2, n], np.int64))
     n, kk, e = 24, 9, 60
     ptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(np.sort(rng.integers(0, n, e)), minlength=n), out=ptr[1:])
@@ -107,8 +105,6 @@ def _float_kernels(rng) -> None:
               rng.integers(-99, 99, (n * kk, 32)).astype(np.int32)):  # fmt: skip
         out = np.zeros((n, 32), np.float32)
         kernels.basis_messages_serial(z, src, index, weight, ptr, np.int64(kk), out, 0, n)
-        bounds = np.array([0, n // 2, n], np.int64)
-        kernels.basis_messages_parallel(z, src, index, weight, ptr, np.int64(kk), out, bounds)
 
 
 def _int8_pair_kernels(rng) -> None:
@@ -137,12 +133,7 @@ CASES: dict[str, tuple[object, tuple[str, ...], Callable, tuple[str, ...]]] = {
     # name: (module, dispatchers recompiled, driver, instructions the A78AE code must contain)
     "float tiles": (
         kernels,
-        (
-            "csr_messages_serial",
-            "csr_messages_parallel",
-            "basis_messages_serial",
-            "basis_messages_parallel",
-        ),  # fmt: skip
+        ("csr_messages_serial", "basis_messages_serial"),
         _float_kernels,
         ("fmla",),  # the tiles' explicit llvm.fma -> NEON fused multiply-add
     ),

@@ -18,10 +18,10 @@ tests/test_cross_target.py.
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
+from xml.etree import ElementTree
 
 import llvmlite.binding as llvm
 import pytest
@@ -33,15 +33,24 @@ MODULES = ("tests/test_threads.py", "tests/test_int8_kernels.py",
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cpu", ["generic", "haswell"])
-def test_kernel_tests_pass_when_numba_compiles_for(cpu):
+def test_kernel_tests_pass_when_numba_compiles_for(cpu, tmp_path):
     if cpu == "haswell" and not llvm.get_host_cpu_features().get("avx512f"):
         pytest.skip("haswell's 256-bit vectors are this host's own code path (no AVX-512)")
     if os.environ.get("NUMBA_CPU_NAME"):
         pytest.skip("already inside a NUMBA_CPU_NAME run")
     env = dict(os.environ, NUMBA_CPU_NAME=cpu)
     env.pop("NUMBA_CPU_FEATURES", None)
+    report = tmp_path / "junit.xml"
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *MODULES],
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-p",
+            "no:cacheprovider",
+            f"--junitxml={report}",
+            *MODULES,
+        ],  # fmt: skip
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -51,5 +60,8 @@ def test_kernel_tests_pass_when_numba_compiles_for(cpu):
     )
     tail = (proc.stdout + proc.stderr)[-4000:]
     assert proc.returncode == 0, f"NUMBA_CPU_NAME={cpu}:\n{tail}"
-    passed = re.search(r"(\d+) passed", proc.stdout)
-    assert passed and int(passed.group(1)) >= 20, tail  # the modules really ran
+    suite = ElementTree.parse(report).getroot()
+    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
+    counts = {k: int(suite.get(k, 0)) for k in ("tests", "failures", "errors", "skipped")}
+    ran = counts["tests"] - counts["skipped"]
+    assert ran >= 20 and counts["failures"] == counts["errors"] == 0, counts  # really ran
