@@ -734,14 +734,27 @@ def _describe(name: str, a) -> str:
     return f"{name} {a.value:g}{unit}: profile{scope} ({tag})"
 
 
+def factor_basis(factor: str, value: float, a=None) -> dict[str, Any]:
+    """Where a planning factor came from: ``measured`` True only for a profile entry with
+    ``assumption = false`` (a host calibration); a budget default or an ``assumption = true``
+    entry is assumed. ``a``: the profile's Assumption, None for a budget default."""
+    return {
+        "factor": factor,
+        "value": value,
+        "measured": a is not None and not a.assumption,
+        "source": "budget default" if a is None else (a.source or a.note or "profile"),
+    }
+
+
 def _efficiency(
     profile: Profile, precision: str, mode: str = "batch"
-) -> tuple[dict[str, float], list[str]]:
+) -> tuple[dict[str, float], list[str], dict[str, dict[str, Any]]]:
     """Sustained-efficiency factors (and, in async mode, the per-update overhead in us) for
     ``precision``: the profile's precision-scoped entry, else its generic one, else the budget
     default. In async mode ``gather_efficiency`` is the profile's ``async_gather_efficiency``
-    when it has one (a host measures it), else its ``gather_efficiency``."""
-    values, notes = {}, []
+    when it has one (a host measures it), else its ``gather_efficiency``. Also returns each
+    factor's `factor_basis` (measured or assumed), keyed like the values."""
+    values, notes, basis = {}, [], {}
     for name, default in DEFAULT_EFFICIENCY.items():
         a = None
         if name == "gather_efficiency" and mode == "async":
@@ -753,6 +766,7 @@ def _efficiency(
             ):
                 values[name] = a.value
                 notes.append(_describe("async_gather_efficiency", a))
+                basis[name] = factor_basis("async_gather_efficiency", a.value, a)
                 continue
             if a is not None:
                 notes.append(
@@ -766,6 +780,7 @@ def _efficiency(
         else:
             values[name] = a.value
             notes.append(_describe(name, a))
+        basis[name] = factor_basis(name, values[name], a)
     if mode == "async":
         a = profile.assumption("update_overhead_us", precision)
         values["update_overhead_us"] = 0.0 if a is None else a.value
@@ -775,7 +790,7 @@ def _efficiency(
             if a is None
             else _describe("update_overhead_us", a)
         )
-    return values, notes
+    return values, notes, basis
 
 
 @dataclass(frozen=True)
@@ -791,6 +806,7 @@ class GraphEngine:
     efficiency: float | None  # the graph's planning factor on ``figure`` (None: e_gather)
     notes: tuple[str, ...]
     scaling: dict[str, Any] | None = None
+    efficiency_basis: dict[str, Any] | None = None  # `factor_basis` of ``efficiency``
 
     @property
     def usable_tops(self) -> float | None:
@@ -878,7 +894,8 @@ def select_graph_engine(
         + ("; rests on an interpretation (assumption = true)" if fig.assumption else "")
         + ")",
     )
-    return GraphEngine("cpu", c, e, tuple(notes), scaling)
+    basis = factor_basis("cpu_gather_efficiency", e, a)
+    return GraphEngine("cpu", c, e, tuple(notes), scaling, basis)
 
 
 def _levels(fn) -> dict[str, float]:
@@ -916,7 +933,7 @@ def _row(
     options: BudgetOptions,
     model: ModelSpec | None,
 ) -> dict[str, Any]:
-    eff, eff_notes = _efficiency(profile, options.precision, work.mode)
+    eff, eff_notes, basis = _efficiency(profile, options.precision, work.mode)
     notes: list[str] = []
     if profile.status != "released":
         notes.append(f"status: {profile.status} (not a chip one can buy)")
@@ -934,6 +951,7 @@ def _row(
     if split:  # the GPU gather factors do not apply to the CPU: cpu_gather_efficiency does
         eff_notes = [n for n in eff_notes if not n.startswith(("gather_eff", "async_gather"))]
         eff["gather_efficiency"] = ge.efficiency  # the graph's factor on its own engine
+        basis["gather_efficiency"] = ge.efficiency_basis
         required_peak = {
             k: (v / ge.efficiency / ge.scaling["share"] + frame_ops / eff["dense_efficiency"])
             / 1e12
@@ -951,11 +969,13 @@ def _row(
         "required_tops": required,
         "required_peak_tops": required_peak,
         "efficiency": {k.removesuffix("_efficiency"): v for k, v in eff.items()},
+        "efficiency_basis": {k.removesuffix("_efficiency"): v for k, v in basis.items()},
         "overhead_s_per_s": overhead,
         "graph_engine": ge.engine,
         "stages": {"graph": ge.engine, "cnn": ge.engine, "head": ge.engine},
         "engines": None,
         "binds": None,
+        "binding_engine": None,
     }
     if sel is None:
         notes.append(
@@ -968,7 +988,7 @@ def _row(
             available_tops=None,
             available_figure=None,
             utilisation=None,
-            bandwidth=_bandwidth(profile, pm, work, load, options, eff, notes),
+            bandwidth=_bandwidth(profile, pm, work, load, options, eff, notes, basis),
             binding_utilisation=None,
             bound=None,
             verdict="unknown",
@@ -1004,11 +1024,13 @@ def _row(
                 "usable_tops": cpu_tops,
                 "scaling": ge.scaling,
                 "utilisation": u_graph,
+                "efficiency": [basis["gather_efficiency"]],
             },
             dense_engine: {
                 "stages": ["cnn", "head"],
                 "available_tops": avail,
                 "utilisation": dict.fromkeys(LOAD_LEVELS, u_dense),
+                "efficiency": [basis["dense_efficiency"]],
             },
         }
     else:
@@ -1018,16 +1040,18 @@ def _row(
                 "stages": ["graph", "cnn", "head"],
                 "available_tops": avail,
                 "utilisation": util,
+                "efficiency": [basis["gather_efficiency"], basis["dense_efficiency"]],
             }
         }
-    bw = _bandwidth(profile, pm, work, load, options, eff, notes)
+    bw = _bandwidth(profile, pm, work, load, options, eff, notes, basis)
     binding = {k: max(util[k], bw["utilisation"][k]) if bw else util[k] for k in LOAD_LEVELS}
     lvl = options.verdict_load
-    bound = "bandwidth" if bw and bw["utilisation"][lvl] > util[lvl] else "compute"
+    binding_engine = _binding_engine(engines, util, bw)
+    bound = "bandwidth" if binding_engine[lvl] == "bandwidth" else "compute"
     if bound == "bandwidth":
         binds = "bandwidth (DRAM, shared by every engine)"
     else:
-        top = max(engines, key=lambda e: engines[e]["utilisation"][lvl])
+        top = binding_engine[lvl]
         binds = f"{top} compute ({' + '.join(engines[top]['stages'])})"
     row.update(
         engine=dense_engine,
@@ -1039,6 +1063,7 @@ def _row(
         graph_engine=ge.engine if split else dense_engine,
         engines=engines,
         binds=binds,
+        binding_engine=binding_engine,
         available_tops=avail,
         available_figure={
             "engine": fig.engine,
@@ -1065,6 +1090,20 @@ def _row(
         assumptions=notes + list(ge.notes) + eff_notes + _work_notes(work, load, options, model),
     )
     return row
+
+
+def _binding_engine(
+    engines: dict[str, dict[str, Any]], util: dict[str, float], bw: dict[str, Any] | None
+) -> dict[str, str]:
+    """Per load level, what binds: "bandwidth" when its utilisation exceeds the compute
+    utilisation, else the engine (a key of ``engines``) with the largest utilisation."""
+    out = {}
+    for lvl in LOAD_LEVELS:
+        if bw is not None and bw["utilisation"][lvl] > util[lvl]:
+            out[lvl] = "bandwidth"
+        else:
+            out[lvl] = max(engines, key=lambda e, lvl=lvl: engines[e]["utilisation"][lvl])
+    return out
 
 
 def max_event_rate(
@@ -1171,6 +1210,7 @@ def _bandwidth(
     options: BudgetOptions,
     eff: dict[str, float],
     notes: list[str],
+    basis: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any] | None:
     fig = pm.memory.bandwidth if pm is not None and pm.memory.bandwidth else None
     if fig is None:
@@ -1197,6 +1237,7 @@ def _bandwidth(
         "required_gbps": req,
         "utilisation": {k: v / usable for k, v in req.items()},
         f"required_gbps_{other.replace('-', '_')}": req_other,
+        "efficiency": None if basis is None else basis["bandwidth_efficiency"],
     }
 
 
