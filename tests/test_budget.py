@@ -766,5 +766,5 @@ def test_cli_graph_engine(capsys, bundle):
     assert cpu["chips"][0]["stages"]["graph"] == "cpu"
     assert gpu["chips"][0]["stages"]["graph"] == "gpu"
     assert main([*base, "--graph-engine", "dla"]) == 2
-    assert main(base[:-1]) == 0
+    assert main([*base[:-1], "--wide"]) == 0  # the engines per stage: a column of --wide
     assert "graph / cnn+head" in capsys.readouterr().out

@@ -2,13 +2,16 @@
 
     eventad profile BUNDLE --chip NAME|all [--events FILE | --rate EV_PER_S] [--fps 20]
                     [--objects 10] [--precision int8|fp16|fp32] [--degree D] [--measure-graph]
+                    [--chart FILE.png] [--wide]
     eventad profile --list
     eventad profile calibrate --out FILE.toml [--bundle BUNDLE [--clip DIR]] [--quick]
 
 `calibrate` measures this host (runtime/calibrate.py) and writes a ``host`` profile.
 
 Without --events or --rate the paper's loads are used (~560k ev/s normal, 10M ev/s peak).
-docs/budget.md explains the model and every default.
+The human output is one verdict line per chip (`--wide`: every column); `--chart` draws the
+capacity figure (eventad/reporting/capacity_plot.py). docs/budget.md explains the model and
+every default.
 """
 
 from __future__ import annotations
@@ -155,8 +158,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--chart",
         metavar="FILE.png",
-        help="also write a PNG: required (at sustained efficiency) vs available "
-        "TOPS per chip at normal and p99 load",
+        help="also write the capacity figure (PNG): per chip and power mode each engine's "
+        "utilisation at normal, p99 and peak load, the binding engine marked; max events/s per "
+        "chip against the stream's rates; the paper's rows apart (docs/budget.md)",
+    )
+    parser.add_argument(
+        "--wide",
+        action="store_true",
+        help="human output: the full table (TOPS, need@eff, available, utilisation, bandwidth, "
+        "binds, max ev/s, latency) instead of one verdict line per chip",
     )
     cal = parser.add_argument_group("calibrate (eventad profile calibrate --out FILE)")
     cal.add_argument("--out", metavar="FILE", help="calibrate: host profile .toml to write")
@@ -234,6 +244,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     mpath = bundle.path / MANIFEST
     if args.peak_rate is not None and args.rate is None:
         raise InputError("--peak-rate", "only valid together with --rate")
+    if args.chart and Path(args.chart).suffix.lower() != ".png":
+        raise InputError("--chart", "", expected="a .png path", got=str(args.chart))
     for flag, on in (
         ("--measure-graph", args.measure_graph),
         ("--measure-async", args.measure_async),
@@ -309,9 +321,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     report["bundle"] = str(args.bundle)
     report["work"]["objects_source"] = objects_source
     report["work"]["fps_source"] = fps_source
+    add_verdict_lines(report)
+    report["wide"] = bool(args.wide)
     if args.chart:
-        report["chart"] = str(write_chart(report, args.chart))
+        from eventad.runtime.errors import require_module
+
+        require_module("matplotlib", "report")
+        from eventad.reporting.capacity_plot import plot_capacity
+
+        report["chart"] = str(plot_capacity(report, args.chart, source="budget"))
     return report
+
+
+def add_verdict_lines(report: dict[str, Any]) -> None:
+    """Each chip row gets ``verdict_line``: does it fit, and what binds, in one line."""
+    from eventad.reporting.capacity import (
+        capacity_rows,
+        utilisation_limit,
+        verdict_level,
+        verdict_line,
+    )
+
+    lvl, limit = verdict_level(report), utilisation_limit(report)
+    for row, cap in zip(report["chips"], capacity_rows(report), strict=True):
+        row["verdict_line"] = verdict_line(cap, lvl, limit)
 
 
 def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
@@ -362,54 +395,6 @@ def _measure_async(args: argparse.Namespace, events, frame_times, options):
         t_end=max(t_end, int(part["t"][-1])),
         source=str(args.events),
     )
-
-
-def write_chart(report: dict[str, Any], out: str | Path) -> Path:
-    """PNG (matplotlib Agg): per chip row with a figure, bars of the required peak-equivalent
-    TOPS (required / sustained efficiency) at normal, p99 and peak load and the available TOPS;
-    log y."""
-    path = Path(out)
-    if path.suffix.lower() != ".png":
-        raise InputError("--chart", "", expected="a .png path", got=str(out))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from eventad.runtime.atomic import atomic_path
-
-    rows = [c for c in report["chips"] if c["available_tops"] is not None]
-    if not rows:
-        raise InputError("--chart", "no chip row has a figure for this precision to chart")
-    labels = [c["name"] + (f"\n{c['power_mode']}" if c["power_mode"] else "") for c in rows]
-    x = np.arange(len(rows))
-    series = [
-        ("required, normal", [c["required_peak_tops"]["normal"] for c in rows], "#4c72b0"),
-        ("required, p99", [c["required_peak_tops"]["p99"] for c in rows], "#dd8452"),
-        ("required, peak", [c["required_peak_tops"]["peak"] for c in rows], "#c44e52"),
-        ("available", [c["available_tops"] for c in rows], "#55a868"),
-    ]
-    fig, ax = plt.subplots(figsize=(max(8.0, 0.55 * len(rows) + 3), 5.5))
-    for k, (name, vals, colour) in enumerate(series):
-        ax.bar(x + (k - 1.5) * 0.2, vals, 0.2, label=name, color=colour)
-    ax.set_yscale("log")
-    ax.set_xticks(x, labels, rotation=70, ha="right", fontsize=7)
-    ax.set_ylabel("TOPS / TFLOPS (1e12 ops/s)")
-    load = report["stream"]["load"]
-    ax.set_title(
-        f"{report['work'].get('config', '?')}: {report['options']['precision']} dense; "
-        f"load normal {load['normal_ev_per_s']:.3g}, p99 {load['p99_ev_per_s']:.3g}, peak "
-        f"{load['peak_ev_per_s']:.3g} ev/s; required at sustained efficiency",
-        fontsize=9,
-    )
-    ax.legend(fontsize=8)
-    ax.grid(axis="y", which="both", alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
 
 
 def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
@@ -511,10 +496,13 @@ def _format_list(result: dict[str, Any]) -> str:
 
 
 def _rate(v: float | None) -> str:
-    """events/s as 2.95M / 257k."""
+    """events/s as 1.66G / 2.95M / 257k."""
     if v is None:
         return "-"
-    return f"{v / 1e6:.3g}M" if v >= 1e6 else f"{v / 1e3:.3g}k"
+    for div, unit in ((1e9, "G"), (1e6, "M")):
+        if v >= div:
+            return f"{v / div:.3g}{unit}"
+    return f"{v / 1e3:.3g}k"
 
 
 def _latency(lat: dict[str, Any] | None, lvl: str) -> str:
@@ -567,11 +555,60 @@ def format_human(result: dict[str, Any]) -> str:
         )
         + f"; work from {work['work_source']}",
         f"precision {opts['precision']} dense, engine {opts['engine']} (cnn, head), graph engine "
-        f"{opts.get('graph_engine', 'gpu')}; need@eff = required / sustained efficiency; "
-        "avail graph on the cpu = its peak x Amdahl speedup / cores; "
-        f"verdict on the {lvl} load",
+        f"{opts.get('graph_engine', 'gpu')}; "
+        + (
+            "need@eff = required / sustained efficiency; avail graph on the cpu = its peak x "
+            "Amdahl speedup / cores; "
+            if result.get("wide")
+            else "utilisation = required at sustained efficiency / available; "
+        )
+        + f"verdict on the {lvl} load",
         "",
     ]
+    lines += _wide_table(result, lvl) if result.get("wide") else _verdict_table(result, lvl)
+    ref = result["paper_reference"]
+    lines += [
+        "",
+        f"paper: {ref['mflops_per_event']} MFLOPs/event x {_num(ref['peak_ev_per_s'])} "
+        f"ev/s = {ref['required_tflops']['peak']:.4g} TFLOPs vs {ref['chip']} "
+        f"{ref['available_tops']:g} TOPS ({ref['utilisation']['peak']:.1%}, "
+        f"{ref['power_w']:g} W)",
+    ]
+    if not result.get("wide"):
+        lines.append("every column: --wide; the capacity figure: --chart FILE.png")
+    return "\n".join(lines)
+
+
+def _verdict_table(result: dict[str, Any], lvl: str) -> list[str]:
+    """One verdict line per chip row; the paper's own rows (one "total" engine) apart."""
+    from eventad.reporting.capacity import PAPER_KIND
+
+    def rows(paper: bool) -> list[list[str]]:
+        return [
+            [
+                c["name"],
+                c["power_mode"] or "-",
+                _rate((c.get("max_events_per_s") or {}).get("events_per_s")),
+                c.get("verdict_line") or c["verdict"],
+            ]
+            for c in result["chips"]
+            if (c.get("kind") == PAPER_KIND) == paper
+        ]
+
+    header = ["chip", "mode", "max ev/s", f"does it fit, and what binds (verdict on {lvl})"]
+    lines = _table(header, rows(False)) if rows(False) else []
+    if rows(True):
+        lines += [
+            *([""] if lines else []),
+            "the paper's own analysis rows (profiles/paper-*.toml: graph, CNN and head on one "
+            '"total" engine at the paper\'s table figure):',
+            *_table(header, rows(True)),
+        ]
+    return lines
+
+
+def _wide_table(result: dict[str, Any], lvl: str) -> list[str]:
+    """Every column of every chip row (``--wide``)."""
     rows = []
     for c in result["chips"]:
         req, reqp = c["required_tops"], c["required_peak_tops"]
@@ -594,7 +631,7 @@ def format_human(result: dict[str, Any]) -> str:
                 _latency(c.get("latency"), lvl),
             ]
         )
-    lines += _table(
+    return _table(
         [
             "chip",
             "mode",
@@ -611,15 +648,6 @@ def format_human(result: dict[str, Any]) -> str:
         ],
         rows,
     )
-    ref = result["paper_reference"]
-    lines += [
-        "",
-        f"paper: {ref['mflops_per_event']} MFLOPs/event x {_num(ref['peak_ev_per_s'])} "
-        f"ev/s = {ref['required_tflops']['peak']:.4g} TFLOPs vs {ref['chip']} "
-        f"{ref['available_tops']:g} TOPS ({ref['utilisation']['peak']:.1%}, "
-        f"{ref['power_w']:g} W)",
-    ]
-    return "\n".join(lines)
 
 
 def _stages(c: dict) -> str:
