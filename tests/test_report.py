@@ -21,6 +21,8 @@ from eventad.runtime.errors import InputError
 from eventad.runtime.evaluate import clip_series, write_run
 from eventad.runtime.metrics import ClipScores, evaluate_clips, throughput
 from eventad.runtime.pipeline import STAGES, ClipResult
+from tests._capacity import hand_made_budget
+from tests.test_budget import bundle  # noqa: F401 (fixture)
 
 FPS = 20.0
 
@@ -125,46 +127,7 @@ def fake_result(precision: str, shift: float = 0.0, seed: int = 0) -> dict:
     }
 
 
-PROFILE = {
-    "stream": {
-        "load": {
-            "normal_ev_per_s": 5.6e5,
-            "p99_ev_per_s": 1e7,
-            "peak_ev_per_s": 1e7,
-            "source": "test loads",
-        }
-    },
-    "options": {"verdict_load": "p99"},
-    "chips": [
-        {
-            "name": "chip-a",
-            "power_mode": None,
-            "verdict": "fits",
-            "bound": "compute",
-            "available_tops": 100.0,
-            "required_tops": {"p99": 3.0},
-            "binding_utilisation": {"normal": 0.01, "p99": 0.3},
-        },
-        {
-            "name": "chip-b",
-            "power_mode": "15W",
-            "verdict": "does not fit",
-            "bound": "bandwidth",
-            "available_tops": 5.0,
-            "required_tops": {"p99": 30.0},
-            "binding_utilisation": {"normal": 1.5, "p99": 20.0},
-        },
-        {
-            "name": "chip-c",
-            "power_mode": None,
-            "verdict": "unknown",
-            "bound": None,
-            "available_tops": None,
-            "required_tops": None,
-            "binding_utilisation": None,
-        },
-    ],
-}
+PROFILE = hand_made_budget()
 
 TRAIN = {
     "checkpoint": "ck.pt",
@@ -224,7 +187,8 @@ def test_single_run_report(single):
         assert f"]({name})" in md
         assert f'src="{name}"' in html
     assert re.findall(r'src="([^"]+)"', html) == out["images"]
-    assert "chip-b [15W]" in md and "does not fit" in md
+    assert "chip-a [15W]" in md and "fits at p99 load: DRAM bandwidth at 93 %" in md
+    assert "The paper's own analysis rows" in md.split("paper-x")[0]  # set apart
     assert "vs" not in md.split("## Risk")[0].split("## Results")[1].split("|")[0]
     assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</html>")
 
@@ -273,6 +237,36 @@ def test_report_cli(single, tmp_path, capsys):
     assert (tmp_path / "cli" / "report.html").is_file()
     assert r["profile"].endswith("profile.json") and r["training"].endswith("train.json")
     assert main(["report", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_report_capacity_options(single, tmp_path, capsys, bundle):  # noqa: F811
+    run = str(single[2] / "run")
+    other = hand_made_budget()
+    other["chips"] = other["chips"][:1]
+    other["chips"][0]["name"] = "chip-z"
+    (tmp_path / "z.json").write_text(json.dumps(other))
+    argv = ["report", run, "--out", str(tmp_path / "p"), "--profile", str(tmp_path / "z.json")]
+    assert main([*argv, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    md = (tmp_path / "p" / "report.md").read_text()
+    assert "chip-z" in md and "chip-a" not in md  # the given profile, not RUN_DIR's
+    assert r["profile"] == f"`{tmp_path / 'z.json'}`" and "capacity.png" in r["images"]
+    # --capacity BUNDLE: the budget computed now, for the chips asked
+    cap = ["report", run, "--out", str(tmp_path / "c"), "--capacity", str(bundle)]
+    assert main([*cap, "--chip", "jetson-orin-nano-8gb", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    md = (tmp_path / "c" / "report.md").read_text()
+    assert "jetson-orin-nano-8gb [MAXN Super]" in md and "chip-a" not in md
+    assert "eventad profile" in r["profile"] and "capacity.png" in r["images"]
+    _png_ok(tmp_path / "c" / "capacity.png")
+    # errors: one line, exit 2, naming the file or the option
+    (tmp_path / "bad.json").write_text(json.dumps({"chips": [{"name": "x"}], "stream": {}}))
+    bad = ["report", run, "--out", str(tmp_path / "b"), "--profile", str(tmp_path / "bad.json")]
+    assert main(bad) == 2
+    assert "bad.json: chips[0].verdict: missing key" in capsys.readouterr().err
+    assert main(["report", run, "--out", str(tmp_path / "b"), "--chip", "all"]) == 2
+    assert "--chip: only valid together with --capacity" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
 
 
 CONFIG_SMALL = """

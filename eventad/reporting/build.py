@@ -10,12 +10,14 @@ JSON is present); how everything was measured. Layout of RUN_DIR: docs/report.md
 from __future__ import annotations
 
 import datetime as _dt
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from eventad.reporting import plots
+from eventad.reporting.capacity_section import capacity_blocks
 from eventad.reporting.document import (
     Block,
     Bullets,
@@ -268,55 +270,22 @@ def _latency_section(runs: list[Run], out: Path, blocks: list[Block]) -> list[st
     return ["latency.png"]
 
 
-def _capacity_section(inputs: ReportInputs, out: Path, blocks: list[Block]) -> list[str]:
-    blocks.append(Heading(2, "Capacity per chip"))
-    prof = inputs.profile
-    if prof is None:
+def _capacity_section(
+    profile: dict[str, Any] | None, origin: str, out: Path, blocks: list[Block]
+) -> list[str]:
+    if profile is None:
+        blocks.append(Heading(2, "Capacity per chip"))
         blocks.append(
             Para(
-                "No chip profile in the run folder. Add one with `eventad profile "
-                "BUNDLE --chip all --events EVENTS.npz --json > RUN_DIR/profile.json`."
+                "No chip profile in the run folder. Add one with `eventad report RUN --capacity "
+                "BUNDLE [--chip all] [--events CLIP]`, or `eventad profile BUNDLE --chip all "
+                "--events EVENTS.npz --json > RUN_DIR/profile.json` (or pass it with `--profile`)."
             )
         )
         return []
-    rows = plots.capacity_rows(prof)
-    lvl = rows[0]["level"] if rows else "p99"
-    blocks.append(
-        Para(
-            f"From `{inputs.profile_path}` (`eventad profile --json`; the model and "
-            "its assumptions: docs/budget.md). Binding utilisation = the larger of "
-            "compute and bandwidth use relative to the usable peak; above 1 the chip "
-            "does not keep up with that load."
-        )
-    )
-    blocks.append(
-        Table(
-            (
-                "chip",
-                "verdict",
-                "bound",
-                "util normal",
-                f"util {lvl}",
-                f"required TOPS {lvl}",
-                "available TOPS",
-            ),
-            tuple(
-                (
-                    r["chip"],
-                    r["verdict"],
-                    str(r["bound"] or "-"),
-                    _num(r["normal"]),
-                    _num(r["load"]),
-                    _num(r["required_tops"], 2),
-                    _num(r["available_tops"], 1),
-                )
-                for r in rows
-            ),
-        )
-    )
-    plots.plot_capacity(prof, out / "capacity.png")
-    blocks.append(Image("capacity.png", "capacity per chip"))
-    return ["capacity.png"]
+    more, images = capacity_blocks(profile, origin, out, source=origin.strip("`"))
+    blocks += more
+    return images
 
 
 def _training_section(inputs: ReportInputs, out: Path, blocks: list[Block]) -> list[str]:
@@ -401,10 +370,23 @@ def _details(runs: list[Run]) -> list[Block]:
 
 
 def write_report(
-    run_dir: str | Path, out_dir: str | Path, *, max_clips: int = 24, overwrite: bool = False
+    run_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    max_clips: int = 24,
+    overwrite: bool = False,
+    profile: dict[str, Any] | None = None,
+    profile_origin: str | None = None,
 ) -> dict[str, Any]:
-    """Write report.md, report.html and the PNGs to ``out_dir``; returns what was written."""
+    """Write report.md, report.html and the PNGs to ``out_dir``; returns what was written.
+    ``profile``: a budget (`eventad profile --json`'s dict) to use instead of one found in
+    RUN_DIR; ``profile_origin`` says where it came from (shown in the report)."""
     inputs = find_inputs(run_dir)
+    if profile is not None:
+        inputs = replace(inputs, profile=profile, profile_path=None)
+    origin = profile_origin or (
+        f"`{inputs.profile_path}`" if inputs.profile_path else "the given profile"
+    )
     runs = inputs.runs
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
@@ -451,7 +433,7 @@ def write_report(
         for k, r in enumerate(runs, start=1):
             images += _risk_section(r, tmp, blocks, max_clips, k)
         images += _latency_section(runs, tmp, blocks)
-        images += _capacity_section(inputs, tmp, blocks)
+        images += _capacity_section(inputs.profile, origin, tmp, blocks)
         images += _training_section(inputs, tmp, blocks)
         blocks += _details(runs)
         write_text(tmp / "report.md", to_markdown(blocks))
@@ -462,6 +444,10 @@ def write_report(
         "report_html": str(out_dir / "report.html"),
         "images": images,
         "runs": [{"label": r.label, "path": str(r.path)} for r in runs],
-        "profile": None if inputs.profile_path is None else str(inputs.profile_path),
+        "profile": None
+        if inputs.profile is None
+        else str(inputs.profile_path)
+        if inputs.profile_path
+        else profile_origin,
         "training": None if inputs.training_path is None else str(inputs.training_path),
     }

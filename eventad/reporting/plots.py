@@ -4,8 +4,7 @@
   object's (red), the ground-truth anomaly window (shaded), the accident time, the alert
   threshold and the first alarm.
 - `plot_latency`: per-frame latency histogram per pipeline stage, p50 / p99 marked.
-- `plot_capacity`: per chip profile, the binding utilisation (compute or bandwidth) at the
-  normal and the verdict load; 1.0 = the usable peak.
+- the capacity figure: `capacity_plot.plot_capacity`; the parity gate: `parity_plot`.
 - `plot_compare_series` / `plot_compare_scatter`: two runs on the same clips (fp32 vs int8).
 - `plot_training`: loss and validation AUC per epoch.
 Times are seconds of stream time from the clip's first frame.
@@ -28,7 +27,7 @@ FRAME_MAX = "#222222"
 WINDOW = "#ffbf69"
 THRESH = "#1f77b4"
 RUN_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b")
-VERDICT_COLOURS = {
+VERDICT_COLOURS = {  # fills (capacity_plot)
     "fits": "#2ca02c",
     "fits normal only": "#ffb000",
     "does not fit": "#d62728",
@@ -252,91 +251,6 @@ def plot_latency(samples: Sequence[tuple[str, dict[str, list[float]]]], path: st
             ax.legend(loc="center right", frameon=False)
     fig.suptitle(
         "Latency per frame and stage (solid: p50, dashed: p99)", x=0.01, ha="left", fontsize=10.5
-    )
-    fig.tight_layout()
-    return _save(fig, Path(path))
-
-
-def capacity_rows(profile: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per chip (and power mode) of an `eventad profile --json` result."""
-    lvl = (profile.get("options") or {}).get("verdict_load", "p99")
-    rows = []
-    for c in profile.get("chips", []):
-        util = c.get("binding_utilisation")
-        name = c.get("name", "?") + (f" [{c['power_mode']}]" if c.get("power_mode") else "")
-        rows.append(
-            {
-                "chip": name,
-                "verdict": c.get("verdict", "unknown"),
-                "bound": c.get("bound"),
-                "available_tops": c.get("available_tops"),
-                "normal": None if util is None else util.get("normal"),
-                "load": None if util is None else util.get(lvl),
-                "level": lvl,
-                "required_tops": (c.get("required_tops") or {}).get(lvl),
-            }
-        )
-    return rows
-
-
-def plot_capacity(profile: dict[str, Any], path: str | Path) -> Path:
-    """Binding utilisation per chip at the normal and the verdict load (log scale)."""
-    plt = _plt()
-    rows = capacity_rows(profile)
-    lvl = rows[0]["level"] if rows else "p99"
-    n = max(1, len(rows))
-    fig, ax = plt.subplots(figsize=(8.6, 0.32 * n + 1.5))
-    y = np.arange(n)[::-1]
-    known = [v for r in rows for v in (r["normal"], r["load"]) if v]
-    lo = min([*known, 0.5]) / 2
-    hi = max([*known, 2.0]) * 6
-    for yi, r in zip(y, rows, strict=True):
-        colour = VERDICT_COLOURS.get(r["verdict"], OTHER)
-        if r["normal"] is None:
-            ax.text(
-                lo * 1.1,
-                yi,
-                "no figure in the profile (unknown)",
-                va="center",
-                fontsize=7.5,
-                color=OTHER,
-            )
-            continue
-        ax.barh(yi, r["load"], left=lo, height=0.62, color=colour, alpha=0.35, lw=0)
-        ax.barh(yi, r["normal"], left=lo, height=0.62, color=colour, alpha=0.95, lw=0)
-        ax.text(
-            max(r["load"], r["normal"]) * 1.1,
-            yi,
-            f"{r['normal']:.2g} / {r['load']:.2g}",
-            va="center",
-            fontsize=7,
-        )
-    ax.axvline(1.0, color="black", lw=1.0, ls="--")
-    ax.text(1.0, n - 0.35, " usable peak", fontsize=7.5, va="bottom")
-    ax.set_xscale("log")
-    ax.set_xlim(lo, hi)
-    ax.set_ylim(-0.7, n - 0.1)
-    ax.set_yticks(y, [r["chip"] for r in rows])
-    ax.set_xlabel(
-        f"binding utilisation (dark: normal load, light: {lvl} load; > 1 does not keep up)"
-    )
-    load = (profile.get("stream") or {}).get("load") or {}
-    src = load.get("source", "")
-    ax.set_title(
-        f"Capacity per chip: normal {load.get('normal_ev_per_s', 0):.3g} ev/s, {lvl} "
-        f"{load.get(f'{lvl}_ev_per_s', 0):.3g} ev/s" + (f"\n({src})" if src else ""),
-        loc="left",
-    )
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in VERDICT_COLOURS.values()]
-    ax.legend(
-        handles,
-        list(VERDICT_COLOURS),
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        frameon=False,
-        fontsize=7.5,
-        title="verdict",
-        title_fontsize=7.5,
     )
     fig.tight_layout()
     return _save(fig, Path(path))

@@ -63,6 +63,22 @@ def _is_training(data: Any) -> bool:
     return isinstance(data, dict) and isinstance(data.get("history"), list)
 
 
+def read_profile(path: str | Path) -> dict[str, Any]:
+    """A chip-profile JSON (`eventad profile --json`); InputError when it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid JSON ({exc})") from None
+    if not _is_profile(data):
+        raise InputError(
+            path, "not an `eventad profile --json` output", field="chips", expected="a list"
+        )
+    return data
+
+
 def _labels(folders: list[Path], datas: list[dict[str, Any]]) -> list[str]:
     """Precision as the label where it is unique among the runs, else folder (precision)."""
     precs = [str((d.get("bundle") or {}).get("precision", "?")) for d in datas]
