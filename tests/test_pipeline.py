@@ -81,3 +81,33 @@ def test_run_threads_flag(tiny_bundle, tmp_path, capsys):
     capsys.readouterr()
     assert main(["run", str(tiny_bundle), str(clip), "--threads", "-1", "--json"]) == 2
     assert "--threads" in capsys.readouterr().out
+
+
+def test_run_latency_out(tiny_bundle, tmp_path, capsys):
+    """`eventad run --latency-out`: every per-frame (batch) or per-update (async) sample, from
+    which the summary's percentiles are taken."""
+    import json
+
+    from eventad.cli import main
+    from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
+
+    clip = write_clip(
+        simulate_clip(ClipOptions(scenario="normal", seed=2, n_frames=3)), tmp_path / "clip"
+    )
+    lat = tmp_path / "latency.json"
+    base = ["run", str(tiny_bundle), str(clip), "--latency-out", str(lat), "--json"]
+    assert main([*base, "--threads", "1"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    data = json.loads(lat.read_text())
+    assert s["latency"] == str(lat) and data["unit"] == "ms" and data["per"] == "frame"
+    assert set(data["stages"]) == set(s["latency_ms"])
+    for stage, v in data["stages"].items():
+        assert len(v) == s["frames"] == 3
+        assert s["latency_ms"][stage]["p50"] == pytest.approx(float(np.percentile(v, 50)))
+    assert main([*base, "--mode", "async", "--max-speed"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    data = json.loads(lat.read_text())
+    assert data["per"] == "update" and len(data["stages"]["update"]) == s["updates"]
+    assert s["update_latency_ms"]["p99"] == pytest.approx(
+        float(np.percentile(data["stages"]["update"], 99))
+    )

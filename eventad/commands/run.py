@@ -22,6 +22,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fps", type=float, default=20.0, help="window rate without frames (default 20)"
     )
     p.add_argument("--out", help="scores JSONL path (default: none)")
+    p.add_argument(
+        "--latency-out",
+        metavar="FILE.json",
+        help="also write every latency sample (ms) as JSON, the run folder's latency.json "
+        "layout: per frame and stage (batch), or per update (async; stage 'update')",
+    )
     add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
@@ -121,16 +127,29 @@ def run(args: argparse.Namespace) -> dict:
     )
     if args.out:
         result.write_jsonl(args.out)
+    if args.latency_out:
+        write_latency(args.latency_out, "frame", result.latency_ms)
     summary = result.summary()
     summary.update(
         bundle=str(args.bundle),
         config=cfg.name,
         scores=args.out,
+        latency=args.latency_out,
         score=args.score,
         max_score=max((r["score"] for r in result.rows), default=None),
         providers=providers,
     )
     return summary
+
+
+def write_latency(path: str, per: str, stages: dict[str, list[float]]) -> None:
+    """``{"unit": "ms", "per": per, "stages": {stage: [ms, ...]}}``, written atomically."""
+    import json
+
+    from eventad.runtime.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({"unit": "ms", "per": per, "stages": stages}) + "\n")
 
 
 def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
@@ -155,12 +174,17 @@ def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
         with atomic_path(args.out) as tmp, open(tmp, "w") as fh:
             for row in res.rows:
                 fh.write(json.dumps(row) + "\n")
+    if args.latency_out:
+        write_latency(
+            args.latency_out, "update", {"update": [u["latency_ms"] for u in res.updates]}
+        )
     summary = res.summary()
     summary.update(
         mode="async",
         bundle=str(args.bundle),
         config=cfg.name,
         scores=args.out,
+        latency=args.latency_out,
         score=args.score,
         max_score=max((r["score"] for r in res.rows), default=None),
         micro_batch_ms=args.micro_batch_ms,
