@@ -1,7 +1,9 @@
 """`eventad demo`: the main job end to end on an embedded default.
 
 simulate a rush-out clip -> export the tiny model to a bundle -> run the bundle on CPU ->
-capacity table for the chip profiles. Each step is the same code path as its own subcommand.
+capacity for the chip profiles -> OUT/report.html (scores over time, capacity figure, latency
+per stage, parity; eventad/reporting/demo_report.py). Each step is the same code path as its
+own subcommand.
 """
 
 from __future__ import annotations
@@ -11,7 +13,10 @@ import sys
 import time
 from pathlib import Path
 
-HELP = "simulate a rush-out clip, export a bundle, run it and print scores, latencies and capacity"
+HELP = (
+    "simulate a rush-out clip, export a bundle, run it, budget it on the chip profiles and "
+    "write OUT/report.html"
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,23 +42,17 @@ def default_checkpoint(config: str) -> Path | None:
     return path if path.is_file() else None
 
 
-def _invoke(argv: list[str]) -> dict:
-    """Run a subcommand in-process through the CLI's own parser; returns its JSON result."""
-    from eventad.cli import build_parser
-
-    args = build_parser().parse_args([*argv, "--json"])
-    return args._module.run(args)
-
-
 def run(args: argparse.Namespace) -> dict:
+    from eventad.commands.invoke import invoke
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     steps = {}
     t0 = time.perf_counter()
 
-    say(f"[1/4] simulating a rush-out clip ({args.frames} frames) -> {out / 'clip'}")
-    steps["simulate"] = _invoke(
+    say(f"[1/5] simulating a rush-out clip ({args.frames} frames) -> {out / 'clip'}")
+    steps["simulate"] = invoke(
         [
             "simulate",
             "--scenario",
@@ -67,19 +66,27 @@ def run(args: argparse.Namespace) -> dict:
             "--force",
         ]
     )
-    say(f"[2/4] exporting config '{args.config}' -> {out / 'bundle'}")
+    say(f"[2/5] exporting config '{args.config}' -> {out / 'bundle'}")
     ckpt = args.checkpoint or (None if args.random_init else default_checkpoint(args.config))
     src = [str(ckpt)] if ckpt else ["--random-init", "--seed", str(args.seed)]
     say(f"      model: {ckpt or f'seeded random init (seed {args.seed})'}")
-    steps["export"] = _invoke(
+    steps["export"] = invoke(
         ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"]
     )
-    say("[3/4] running the bundle over the clip (onnxruntime + numpy LUT graph layers)")
-    steps["run"] = _invoke(
-        ["run", str(out / "bundle"), str(out / "clip"), "--out", str(out / "scores.jsonl")]
+    say("[3/5] running the bundle over the clip (onnxruntime + numpy LUT graph layers)")
+    steps["run"] = invoke(
+        [
+            "run",
+            str(out / "bundle"),
+            str(out / "clip"),
+            "--out",
+            str(out / "scores.jsonl"),
+            "--latency-out",
+            str(out / "latency.json"),
+        ]
     )
-    say("[4/4] capacity on the chip profiles (work from the async runtime's counters, 0.5 s)")
-    steps["profile"] = _invoke(
+    say("[4/5] capacity on the chip profiles (work from the async runtime's counters, 0.5 s)")
+    steps["profile"] = invoke(
         [
             "profile",
             str(out / "bundle"),
@@ -92,7 +99,29 @@ def run(args: argparse.Namespace) -> dict:
             "0.5",
         ]
     )
+    say(f"[5/5] writing the report -> {out / 'report.html'}")
+    steps["report"] = _report(out, steps["profile"])
     return {"out": str(out), "wall_s": round(time.perf_counter() - t0, 2), **steps}
+
+
+def _report(out: Path, profile: dict) -> dict:
+    from eventad.runtime.errors import require_module
+
+    require_module("matplotlib", "report")
+    from eventad.reporting.demo_report import DemoInputs, write_demo_report
+    from eventad.runtime.metrics import EvalOptions
+
+    return write_demo_report(
+        DemoInputs(
+            out=out,
+            clip=out / "clip",
+            scores=out / "scores.jsonl",
+            latency=out / "latency.json",
+            bundle=out / "bundle",
+            profile=profile,
+            threshold=EvalOptions().mtta_threshold,
+        )
+    )
 
 
 def format_human(r: dict) -> str:
@@ -121,6 +150,7 @@ def format_human(r: dict) -> str:
         profile_cmd.format_human(r["profile"]),
         "",
         f"demo finished in {r['wall_s']:.1f} s; outputs in {r['out']}/",
+        f"open {r['report']['report_html']}",
     ]
     return "\n".join(lines)
 
