@@ -147,7 +147,9 @@ def _latency_section(inp: DemoInputs, blocks: list[Block]) -> list[str]:
         Para(
             f"Wall time of each stage of the runtime loop for every {data.get('per', 'frame')} "
             f"on this machine (`{inp.latency}`): preprocess, cnn (cnn.onnx), graph (event graph "
-            "+ graph layers), objects, head (head.onnx), total (the whole frame)."
+            "+ graph layers), objects, head (head.onnx), total (the whole frame) and period "
+            "(wall time between consecutive frames' results; the next frame's CNN overlaps the "
+            "graph work)."
         ),
     ]
     rows = []
