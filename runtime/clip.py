@@ -217,8 +217,9 @@ def _tracks(path: Path, width: int, height: int) -> np.ndarray:
     return out
 
 
-def read_clip(path: str | Path) -> Clip:
-    """Read the clip folder ``path`` (layout in docs/data.md)."""
+def read_clip(path: str | Path, *, sort_events: bool = False) -> Clip:
+    """Read the clip folder ``path`` (layout in docs/data.md); ``sort_events`` sorts events
+    whose timestamps go backwards (stably by t) instead of refusing them."""
     path = Path(path)
     if not path.is_dir():
         raise InputError(path, "no such clip folder")
@@ -253,7 +254,7 @@ def read_clip(path: str | Path) -> Clip:
         raise InputError(
             missing, f"no such frame (clip.json n_frames = {n_frames})", field="images"
         )
-    events = read_npz(path / "events.npz", width, height)
+    events = read_npz(path / "events.npz", width, height, sort_events=sort_events)
     tracks = _tracks(path / "tracks.npy", width, height)
     return Clip(
         path=path,

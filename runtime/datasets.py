@@ -87,14 +87,15 @@ class VideoRef:
     events: str | None
     metadata: str | None = None
 
-    def load(self) -> AnnotatedClip:
+    def load(self, *, sort_events: bool = False) -> AnnotatedClip:
+        """The video as a clip; ``sort_events`` sorts its events stably by t when read."""
         from eventad.runtime import annotations as A
 
         if self.layout == "dota":
             ann = A.annotation_from_dota(self.annotation, self.metadata, video=self.name)
         else:
             ann = A.annotation_from_rol(self.annotation)
-        return AnnotatedClip(self, ann)
+        return AnnotatedClip(self, ann, sort_events=sort_events)
 
 
 def _image_files(folder: Path) -> list[Path]:
@@ -123,10 +124,11 @@ class AnnotatedClip:
     """A DoTA / ROL video as a clip: frames from its image folder, events from its events
     file, boxes and ground truth from its annotation (scaled to the frame size)."""
 
-    def __init__(self, ref: VideoRef, ann: Any) -> None:
+    def __init__(self, ref: VideoRef, ann: Any, *, sort_events: bool = False) -> None:
         import cv2
 
         self.ref, self.ann = ref, ann
+        self.sort_events = sort_events
         self.path = Path(ref.frames)
         self.frame_paths = _image_files(self.path) if self.path.is_dir() else []
         if not self.frame_paths:
@@ -173,7 +175,8 @@ class AnnotatedClip:
             )
         from eventad.runtime.readers import open_events
 
-        return open_events(self.ref.events, self.width, self.height).read_all()
+        src = open_events(self.ref.events, self.width, self.height)
+        return src.read_all(sort_events=self.sort_events)
 
     def frame(self, i: int) -> np.ndarray:
         """Frame ``i`` as RGB uint8 [H, W, 3]."""

@@ -19,7 +19,8 @@ class EventADError(Exception):
 class InputError(EventADError, ValueError):
     """Bad input: names the source (file or flag), the field and what was expected.
 
-    Message form: ``<source>: <field>: expected <expected>, got <got>`` (parts may be omitted).
+    Message form: ``<source>: <field>: <message>; expected <expected>, got <got>; <hint>``
+    (parts may be omitted); ``hint`` says what the user can do about it.
     """
 
     exit_code = 2
@@ -32,6 +33,7 @@ class InputError(EventADError, ValueError):
         field: str | None = None,
         expected: str | None = None,
         got: object | None = None,
+        hint: str | None = None,
     ) -> None:
         parts = []
         if source is not None:
@@ -43,6 +45,8 @@ class InputError(EventADError, ValueError):
             text += f"{'; ' if message else ''}expected {expected}"
             if got is not None:
                 text += f", got {got}"
+        if hint:
+            text += f"{'; ' if text else ''}{hint}"
         parts.append(text)
         super().__init__(": ".join(parts))
         self.source = None if source is None else str(source)

@@ -81,6 +81,7 @@ class EvaluateOptions:
     score: str = "prob"  # "prob" | "logit" (published evaluation: raw logits[:, 1])
     reset_every: int | None = None  # forget track states every k frames (published test: 6)
     published_eval: bool = False  # the published test script's batching/reset/ids (run_clip)
+    sort_events: bool = False  # out-of-order events: sort stably by t (True) or fail the clip
 
     def __post_init__(self) -> None:
         src = "EvaluateOptions"
@@ -157,11 +158,11 @@ def split_paths(dataset_dir: str | Path, split: str) -> list[Path]:
     return paths
 
 
-def read_clip_path(path: str | Path):
+def read_clip_path(path: str | Path, *, sort_events: bool = False):
     """`eventad.runtime.clip.read_clip` (imported lazily)."""
     from eventad.runtime.clip import read_clip
 
-    return read_clip(path)
+    return read_clip(path, sort_events=sort_events)
 
 
 def _get(obj: object, key: str) -> Any:
@@ -405,9 +406,9 @@ class ClipEvaluator:
         opt, cfg = self.opt, self.cfg
         path = Path(item) if isinstance(item, str | Path) else None
         if path is not None:
-            clip = read_clip_path(path)
+            clip = read_clip_path(path, sort_events=opt.sort_events)
         elif hasattr(item, "load"):  # a DoTA / ROL video (eventad.runtime.datasets.VideoRef)
-            clip = item.load()
+            clip = item.load(sort_events=opt.sort_events)
         else:
             clip = item
         if (clip.width, clip.height) != (cfg.sensor.width, cfg.sensor.height):

@@ -3,10 +3,15 @@
 ``EVENT_DTYPE``: structured numpy dtype with fields
   x (uint16, pixels), y (uint16, pixels), t (int64, microseconds), p (int8, -1 or +1).
 Arrays are sorted by t (non-decreasing). Ties keep file order; "older" means lower index.
+
+Time order is checked in one place, `check_time_order` (every reader, `validate_events`, the
+rate statistics, the writers and the graph builders call it); `sort_by_time` is what
+``--sort-events`` does (a stable sort by t, so ties keep file order).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +19,78 @@ import numpy as np
 from eventad.runtime.errors import InputError
 
 EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "i1")])
+SORT_HINT = "pass --sort-events to sort them"
+
+
+@dataclass(frozen=True)
+class BackwardStep:
+    """The first event of a stream whose timestamp is earlier than the one before it."""
+
+    index: int  # the event's index in the stream (global, counted from the first event)
+    t_previous_us: int  # t[index - 1]
+    t_us: int  # t[index] < t_previous_us
+
+    def to_dict(self) -> dict[str, int]:
+        return {"index": self.index, "t_previous_us": self.t_previous_us, "t_us": self.t_us}
+
+
+def first_backward_step(
+    t: np.ndarray, *, first_index: int = 0, t_previous: int | None = None
+) -> BackwardStep | None:
+    """The first i with t[i] < t[i - 1], or None when ``t`` is non-decreasing.
+
+    ``t``: 1-D integer timestamps, the slice of a stream that starts at event ``first_index``;
+    ``t_previous``: the last timestamp of the slice before it (None at the stream's start).
+    """
+    t = np.asarray(t)
+    if t.size == 0:
+        return None
+    if t_previous is not None and int(t[0]) < int(t_previous):
+        return BackwardStep(first_index, int(t_previous), int(t[0]))
+    bad = np.flatnonzero(t[1:] < t[:-1])  # compares, no subtraction: no unsigned wrap-around
+    if bad.size == 0:
+        return None
+    i = int(bad[0]) + 1
+    return BackwardStep(first_index + i, int(t[i - 1]), int(t[i]))
+
+
+def time_order_error(
+    source: str | Path, step: BackwardStep, *, hint: str | None = SORT_HINT
+) -> InputError:
+    """The InputError of a stream that goes back in time at ``step`` (field ``t``)."""
+    i = step.index
+    return InputError(
+        source,
+        f"timestamps go backwards at index {i} "
+        f"(t[{i - 1}] = {step.t_previous_us} us > t[{i}] = {step.t_us} us)",
+        field="t",
+        expected="non-decreasing times",
+        hint=hint,
+    )
+
+
+def check_time_order(
+    t: np.ndarray,
+    source: str | Path,
+    *,
+    first_index: int = 0,
+    t_previous: int | None = None,
+    hint: str | None = SORT_HINT,
+) -> None:
+    """Raise `time_order_error` at the first backward step of ``t`` (see `first_backward_step`).
+
+    ``hint`` ends the message (default: how to sort with ``--sort-events``; None for streams
+    that the user cannot sort, such as the runtime's own micro-batches)."""
+    step = first_backward_step(t, first_index=first_index, t_previous=t_previous)
+    if step is not None:
+        raise time_order_error(source, step, hint=hint)
+
+
+def sort_by_time(events: np.ndarray) -> np.ndarray:
+    """``events`` sorted stably by t (ties keep their order); the array itself when sorted."""
+    if first_backward_step(events["t"]) is None:
+        return events
+    return events[np.argsort(events["t"], kind="stable")]
 
 
 def make_events(x, y, t, p) -> np.ndarray:
@@ -70,23 +147,5 @@ def validate_events(
         raise InputError(
             source, f"event {i}", field="p", expected="-1 or +1", got=int(events["p"][i])
         )
-    t = events["t"]
-    if t_previous is not None and t[0] < t_previous:
-        raise InputError(
-            source,
-            "timestamps go backwards at the start of a slice",
-            field="t",
-            expected=f">= {t_previous}",
-            got=int(t[0]),
-        )
-    bad = np.flatnonzero(np.diff(t) < 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise InputError(
-            source,
-            f"timestamps not sorted at event {i}",
-            field="t",
-            expected=f">= {int(t[i - 1])}",
-            got=int(t[i]),
-        )
+    check_time_order(events["t"], source, t_previous=t_previous)
     return events

@@ -40,6 +40,7 @@ import numpy as np
 
 from eventad.runtime import threads
 from eventad.runtime.errors import InputError
+from eventad.runtime.events import check_time_order
 
 
 @dataclass(frozen=True)
@@ -382,8 +383,7 @@ def check_events(x: np.ndarray, y: np.ndarray, t: np.ndarray, params: GraphParam
                 source, "event outside the sensor", field=name, expected=f"0..{n - 1}",
                 got=f"{lo}..{hi}",
             )  # fmt: skip
-    if t.size > 1 and np.any(np.diff(t) < 0):
-        raise InputError(source, "events not sorted by time", field="t", expected="non-decreasing")
+    check_time_order(t, source, hint=None)
 
 
 def build_event_graph(

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.events import EVENT_DTYPE, check_time_order
 from eventad.runtime.graph import (
     T_NONE,
     GraphParams,
@@ -189,23 +189,10 @@ class IncrementalEventGraph:
         if events.dtype != EVENT_DTYPE:
             raise InputError("events", "", expected=f"dtype {EVENT_DTYPE}", got=events.dtype)
         t_new = events["t"].astype(np.int64)
-        if t_new.size and np.any(np.diff(t_new) < 0):
-            raise InputError(
-                "events",
-                "micro-batch not sorted by time",
-                field="t",
-                expected="non-decreasing timestamps",
-            )
-        check_events(events["x"], events["y"], t_new, p, "events")  # before any state changes
         t_last = int(self.col("t", self.hi - 1, self.hi)[0]) if self.hi > self.lo else None
-        if t_new.size and t_last is not None and t_new[0] < t_last:
-            raise InputError(
-                "events",
-                "timestamps go backwards between micro-batches",
-                field="t",
-                expected=f">= {t_last}",
-                got=int(t_new[0]),
-            )
+        # before any state changes; indices count every event this graph was given
+        check_time_order(t_new, "events", first_index=self.hi, t_previous=t_last, hint=None)
+        check_events(events["x"], events["y"], t_new, p, "events")
         if t_now is None:
             t_now = int(t_new[-1]) if t_new.size else (self.t_now if self.t_now is not None else 0)
         if self.t_now is not None and t_now < self.t_now:

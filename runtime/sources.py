@@ -73,13 +73,15 @@ def open_run_input(
     frames: str | Path | None = None,
     boxes: str | Path | None = None,
     fps: float = 20.0,
+    sort_events: bool = False,
 ):
-    """A ClipSource for `eventad run` (see module docstring)."""
+    """A ClipSource for `eventad run` (see module docstring). Events whose timestamps go
+    backwards are an InputError, unless ``sort_events`` (sorted stably by t)."""
     path = Path(path)
     if path.is_dir() and (path / "clip.json").is_file():
         from eventad.runtime.clip import read_clip
 
-        clip = read_clip(path)
+        clip = read_clip(path, sort_events=sort_events)
         if (clip.width, clip.height) != (width, height):
             raise InputError(
                 path / "clip.json",
@@ -93,7 +95,7 @@ def open_run_input(
         raise InputError(path, "no such file or folder")
     from eventad.runtime.readers import open_events
 
-    events = open_events(path, width, height).read_all()
+    events = open_events(path, width, height).read_all(sort_events=sort_events)
     frame_source = None
     if frames is not None:
         from eventad.runtime.frames import open_frames

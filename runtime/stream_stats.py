@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from eventad.runtime.errors import InputError
+from eventad.runtime.events import check_time_order
 
 DEFAULT_WINDOW_US = 10_000
 
@@ -71,24 +72,7 @@ class RateAccumulator:
         if t.size == 0:
             return
         t = t.astype(np.int64, copy=False)
-        if self._t_last is not None and t[0] < self._t_last:
-            raise InputError(
-                self.source,
-                "timestamps go backwards at the start of a slice",
-                field="t",
-                expected=f">= {self._t_last}",
-                got=int(t[0]),
-            )
-        bad = np.flatnonzero(np.diff(t) < 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            raise InputError(
-                self.source,
-                f"timestamps not sorted at event {i}",
-                field="t",
-                expected=f">= {int(t[i - 1])}",
-                got=int(t[i]),
-            )
+        check_time_order(t, self.source, first_index=self._n, t_previous=self._t_last, hint=None)
         if self._t0 is None:
             self._t0 = int(t[0])
         idx = (t - self._t0) // self.window_us

@@ -91,8 +91,8 @@ def test_accumulator_over_slices_equals_whole_stream():
 @pytest.mark.parametrize(
     ("slices", "match"),
     [
-        ([np.array([5, 3])], "not sorted at event 1"),
-        ([np.array([5, 9]), np.array([8])], "backwards"),
+        ([np.array([5, 3])], r"backwards at index 1 \(t\[0\] = 5 us > t\[1\] = 3 us\)"),
+        ([np.array([5, 9]), np.array([8])], r"backwards at index 2 \(t\[1\] = 9 us > t\[2\] = 8"),
         ([np.array([], dtype=np.int64)], "no events"),
         ([np.array([4, 4, 4])], "one timestamp"),
         ([np.array([0.5, 1.0])], "integer"),

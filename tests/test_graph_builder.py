@@ -170,7 +170,7 @@ def test_bad_input_is_an_input_error():
         build_event_graph(np.array([10]), np.array([0]), np.array([0]), p)
     with pytest.raises(InputError, match="outside the sensor"):
         build_event_graph(np.array([0]), np.array([-1]), np.array([0]), p)
-    with pytest.raises(InputError, match="not sorted"):
+    with pytest.raises(InputError, match=r"backwards at index 1 \(t\[0\] = 5 us > t\[1\] = 4"):
         build_event_graph(np.array([0, 1]), np.array([0, 1]), np.array([5, 4]), p)
     with pytest.raises(InputError, match="one length"):
         build_event_graph(np.array([0, 1]), np.array([0]), np.array([5]), p)

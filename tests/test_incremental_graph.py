@@ -279,11 +279,11 @@ def test_bad_input_is_an_input_error():
     ev = np.zeros(3, EVENT_DTYPE)
     ev["t"] = [5, 3, 9]
     ev["p"] = 1
-    with pytest.raises(InputError, match="not sorted"):
+    with pytest.raises(InputError, match=r"backwards at index 1 \(t\[0\] = 5 us > t\[1\] = 3"):
         g.update(ev)
     ev["t"] = [5, 6, 9]
     g.update(ev)
-    with pytest.raises(InputError, match="backwards"):
+    with pytest.raises(InputError, match=r"backwards at index 3 \(t\[2\] = 9 us > t\[3\] = 5"):
         g.update(ev[:1])
     with pytest.raises(InputError, match="t_now"):
         g.update(np.zeros(0, EVENT_DTYPE), 2)

@@ -293,7 +293,8 @@ def test_backwards_time_across_chunk_boundary_names_index(tmp_path):
     assert t[500] < t[499]
     f = hand_dsec(tmp_path / "e.h5", x, y, t, p, ms=False)
     src = open_events(f, W, H, chunk_events=100)
-    with pytest.raises(InputError, match=f"event 500 \\(t={t[500]} us\\)") as e:
+    step = f"index 500 \\(t\\[499\\] = {t[499]} us > t\\[500\\] = {t[500]} us\\)"
+    with pytest.raises(InputError, match=f"timestamps go backwards at {step}") as e:
         for _ in src.slices(count=1000):
             pass
     assert e.value.field == "t"
@@ -346,7 +347,7 @@ def test_writer_round_trip_exact_streamed(tmp_path, suffix):
 def test_writer_rejects_unsorted_and_leaves_nothing(tmp_path):
     ev = expected_events(*make_columns(100, seed=17))
     out = tmp_path / "o.h5"
-    with pytest.raises(InputError, match="time order"), open_writer(out, W, H) as w:
+    with pytest.raises(InputError, match="backwards at index 50 "), open_writer(out, W, H) as w:
         w.write(ev[50:])
         w.write(ev[:50])
     assert list(tmp_path.iterdir()) == []

@@ -12,6 +12,11 @@ Definitions (t in microseconds, W = ``window_us``, default 10 ms):
 - rate_p99_ev_per_s = the 99th percentile of the K + 1 window rates, numpy's default linear
   interpolation;
 - on_fraction = (number of events with p = +1) / count.
+
+A stream out of time order (``update(..., ordered=False)``) has no p99 window rate (None): its
+windows are not those of the sorted stream (the mean rate needs no order). Its t_first_us /
+t_last_us are then the earliest and the latest timestamps (for a time-ordered stream the first
+and the last event's).
 """
 
 from __future__ import annotations
@@ -50,13 +55,21 @@ class EventStats:
         self.bounds = [None, None, None, None]  # x_min, x_max, y_min, y_max
         self._counts: list[np.ndarray] = []  # counts of non-empty windows, in window order
         self._last_k: int | None = None
+        self.ordered = True
+        self.t_min: int | None = None
+        self.t_max: int | None = None
 
-    def update(self, ev: np.ndarray) -> None:
-        """Add one time-ordered EVENT_DTYPE chunk (chunks given in stream order)."""
+    def update(self, ev: np.ndarray, *, ordered: bool = True) -> None:
+        """Add one EVENT_DTYPE chunk (chunks given in stream order). ``ordered``: whether the
+        stream is still in time order up to and including this chunk (once False, the window
+        rates are dropped and the later chunks only add counts, bounds and the time range)."""
         n = len(ev)
         if n == 0:
             return
         t = ev["t"]
+        lo, hi = int(t.min()), int(t.max())
+        self.t_min = lo if self.t_min is None else min(self.t_min, lo)
+        self.t_max = hi if self.t_max is None else max(self.t_max, hi)
         if self.t_first is None:
             self.t_first = int(t[0])
         self.t_last = int(t[-1])
@@ -68,6 +81,13 @@ class EventStats:
             v = int(fn(ev[name]))
             cur = self.bounds[j]
             self.bounds[j] = v if cur is None else (min(cur, v) if j % 2 == 0 else max(cur, v))
+        self.ordered = self.ordered and ordered
+        if self.ordered:
+            self._count_windows(t)
+
+    def _count_windows(self, t: np.ndarray) -> None:
+        """Add the per-window counts of one time-ordered chunk."""
+        n = len(t)
         k = (t - self.t_first) // self.window_us
         starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
         keys = k[starts]
@@ -98,6 +118,12 @@ class EventStats:
         }
         if self.count == 0:
             return out
+        out["on_fraction"] = self.n_on / self.count
+        if not self.ordered:  # the time range is min .. max; the mean needs no order
+            out["t_first_us"], out["t_last_us"] = self.t_min, self.t_max
+            if self.t_max > self.t_min:
+                out["rate_mean_ev_per_s"] = self.count * 1e6 / (self.t_max - self.t_min)
+            return out
         span = self.t_last - self.t_first
         n_windows = span // self.window_us + 1
         counts = np.concatenate(self._counts)
@@ -105,5 +131,4 @@ class EventStats:
             out["rate_mean_ev_per_s"] = self.count * 1e6 / span
         p99 = _percentile_with_zeros(counts, n_windows - len(counts), 99)
         out["rate_p99_ev_per_s"] = p99 * 1e6 / self.window_us
-        out["on_fraction"] = self.n_on / self.count
         return out

@@ -23,7 +23,13 @@ from typing import Any
 import numpy as np
 
 from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.events import (
+    EVENT_DTYPE,
+    BackwardStep,
+    check_time_order,
+    first_backward_step,
+    sort_by_time,
+)
 
 DEFAULT_CHUNK_EVENTS = 1 << 19  # 524288 events = 6.5 MiB decoded
 # read_all preallocates the output from the header's count only up to this size, so a header
@@ -176,17 +182,33 @@ def pack_columns(
 class StreamChecker:
     """Checks consecutive chunks of one stream: bounds, polarity, non-decreasing t.
 
-    Error indices are global (counted from ``start_index``), times in microseconds.
+    Error indices are global (counted from ``start_index``), times in microseconds. With
+    ``require_order`` False a backward step is not an error: the first one is kept in
+    ``first_step`` and every one is counted in ``backward_steps`` (for summaries and sorting).
     """
 
     def __init__(
-        self, source: str | Path, width: int | None, height: int | None, start_index: int = 0
+        self,
+        source: str | Path,
+        width: int | None,
+        height: int | None,
+        start_index: int = 0,
+        *,
+        require_order: bool = True,
     ) -> None:
         self.source = source
         self.width = width
         self.height = height
         self.index = start_index
         self.t_last: int | None = None
+        self.require_order = require_order
+        self.first_step: BackwardStep | None = None
+        self.backward_steps = 0
+
+    @property
+    def ordered(self) -> bool:
+        """Whether every timestamp seen so far is >= the one before it."""
+        return self.first_step is None
 
     def check(self, ev: np.ndarray) -> np.ndarray:
         n = len(ev)
@@ -218,28 +240,21 @@ class StreamChecker:
                 expected="-1 or +1",
                 got=int(pol[i]),
             )
-        t = ev["t"]
-        if self.t_last is not None and int(t[0]) < self.t_last:
-            raise InputError(
-                self.source,
-                f"timestamps go backwards at event {self.index} (t={int(t[0])} us)",
-                field="t",
-                expected=f">= {self.t_last} (the previous event)",
-                got=int(t[0]),
-            )
-        d = np.diff(t)
-        if n > 1 and int(d.min()) < 0:
-            i = int(np.flatnonzero(d < 0)[0]) + 1
-            raise InputError(
-                self.source,
-                f"timestamps go backwards at event {self.index + i} (t={int(t[i])} us)",
-                field="t",
-                expected=f">= {int(t[i - 1])} (the previous event)",
-                got=int(t[i]),
-            )
+        self._check_order(ev["t"])
         self.index += n
-        self.t_last = int(t[-1])
+        self.t_last = int(ev["t"][-1])
         return ev
+
+    def _check_order(self, t: np.ndarray) -> None:
+        """Raise at the first backward step (``require_order``), else record it."""
+        if self.require_order:
+            check_time_order(t, self.source, first_index=self.index, t_previous=self.t_last)
+            return
+        if self.first_step is None:
+            self.first_step = first_backward_step(t, first_index=self.index, t_previous=self.t_last)
+        if self.first_step is not None:
+            back = int(np.count_nonzero(t[1:] < t[:-1]))
+            self.backward_steps += back + int(self.t_last is not None and t[0] < self.t_last)
 
 
 def bisect_time(n: int, t_at: Callable[[int], int], t_us: int) -> int:
@@ -362,8 +377,19 @@ class EventSource:
         else:
             yield from src
 
-    def read_all(self, *, t_start_us: int | None = None, t_end_us: int | None = None) -> np.ndarray:
-        """All events (or those in [t_start_us, t_end_us)) in one EVENT_DTYPE array."""
+    def read_all(
+        self,
+        *,
+        t_start_us: int | None = None,
+        t_end_us: int | None = None,
+        sort_events: bool = False,
+    ) -> np.ndarray:
+        """All events (or those in [t_start_us, t_end_us)) in one EVENT_DTYPE array.
+
+        A file whose timestamps go backwards is an InputError naming the first such event,
+        unless ``sort_events``: then the events are sorted stably by t (``--sort-events``)."""
+        if sort_events:
+            return self._read_sorted(t_start_us, t_end_us)[0]
         chunks = self.chunks(t_start_us=t_start_us, t_end_us=t_end_us)
         if (
             self.count is None
@@ -386,15 +412,49 @@ class EventSource:
             n += len(ev)
         return out[:n]
 
-    def info(self, window_us: int = 10_000) -> dict[str, Any]:
-        """Streamed statistics (see `eventad.runtime.readers._stats`) plus format and path."""
+    def _unordered_chunks(self, checker: StreamChecker) -> Iterator[np.ndarray]:
+        """Every chunk, checked by ``checker`` (made with ``require_order=False``)."""
+        for ev in self._raw_chunks(0):
+            ev = checker.check(ev)
+            if len(ev):
+                yield ev
+
+    def _read_sorted(
+        self, t_start_us: int | None, t_end_us: int | None
+    ) -> tuple[np.ndarray, StreamChecker]:
+        """(all events sorted stably by t, within the range; the checker that saw the file)."""
+        checker = StreamChecker(self.path, self.width, self.height, require_order=False)
+        ev = sort_by_time(_concat(list(self._unordered_chunks(checker))))
+        if t_start_us is not None:
+            ev = ev[int(np.searchsorted(ev["t"], t_start_us, "left")) :]
+        if t_end_us is not None:
+            ev = ev[: int(np.searchsorted(ev["t"], t_end_us, "left"))]
+        return ev, checker
+
+    def info(self, window_us: int = 10_000, *, sort_events: bool = False) -> dict[str, Any]:
+        """Streamed statistics (see `eventad.runtime.readers._stats`) plus format, path and
+        time order: ``time_ordered``, ``first_backwards`` (index, t_previous_us, t_us of the
+        first event earlier than the one before it, or None) and ``backward_steps``.
+
+        A file out of time order is summarised without its p99 window rate (windows need time
+        order), unless ``sort_events``: then all events are read, sorted and summarised."""
         from eventad.runtime.readers._stats import EventStats
 
         stats = EventStats(window_us)
-        for ev in self.chunks():
+        if sort_events:
+            ev, checker = self._read_sorted(None, None)
             stats.update(ev)
+        else:
+            checker = StreamChecker(self.path, self.width, self.height, require_order=False)
+            for ev in self._unordered_chunks(checker):
+                stats.update(ev, ordered=checker.ordered)
         out: dict[str, Any] = {"path": str(self.path), "format": self.format}
         out.update(stats.result(self.width, self.height))
+        step = checker.first_step
+        out["time_ordered"] = step is None
+        out["first_backwards"] = None if step is None else step.to_dict()
+        out["backward_steps"] = checker.backward_steps
+        out["sorted"] = bool(sort_events)
         return out
 
 

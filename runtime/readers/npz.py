@@ -24,7 +24,12 @@ from typing import IO, Any
 import numpy as np
 
 from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE, polarity_to_signed, validate_events
+from eventad.runtime.events import (
+    EVENT_DTYPE,
+    polarity_to_signed,
+    sort_by_time,
+    validate_events,
+)
 from eventad.runtime.readers.base import EventSource, resolve_size
 
 REQUIRED_FIELDS = ("x", "y", "t", "p")
@@ -133,8 +138,10 @@ def load_npy(path: str | Path) -> np.ndarray:
     return arr
 
 
-def read_npz(path: str | Path, width: int, height: int) -> np.ndarray:
-    """Read all events of a ``.npy``/``.npz`` file, validated against a width x height sensor."""
+def read_npz(path: str | Path, width: int, height: int, *, sort_events: bool = False) -> np.ndarray:
+    """Read all events of a ``.npy``/``.npz`` file, validated against a width x height sensor.
+
+    Timestamps that go backwards are an InputError, unless ``sort_events`` (a stable sort)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such file")
@@ -155,7 +162,10 @@ def read_npz(path: str | Path, width: int, height: int) -> np.ndarray:
         raise InputError(
             path, "", field="events", expected="a 1-D structured array", got=f"shape {arr.shape}"
         )
-    return validate_events(to_event_array(arr, path), width, height, path)
+    events = to_event_array(arr, path)
+    if sort_events:
+        events = sort_by_time(events)
+    return validate_events(events, width, height, path)
 
 
 def _read_header(path: Path, fh: IO[bytes]) -> tuple[tuple[int, ...], np.dtype]:

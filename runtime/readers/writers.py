@@ -27,7 +27,7 @@ import numpy as np
 
 from eventad.runtime.atomic import atomic_path
 from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.events import EVENT_DTYPE, check_time_order
 
 H5_CHUNK_ROWS = 1 << 18
 MS_CHUNK_ROWS = 1 << 16
@@ -66,16 +66,9 @@ class _Writer:
             )
         if len(ev) == 0:
             return
-        t = ev["t"]
-        if (self.t_last is not None and int(t[0]) < self.t_last) or (
-            len(ev) > 1 and int(np.diff(t).min()) < 0
-        ):
-            raise InputError(
-                self.path,
-                f"events after #{self.count} not in time order",
-                field="t",
-                expected="non-decreasing t",
-            )
+        check_time_order(
+            ev["t"], self.path, first_index=self.count, t_previous=self.t_last, hint=None
+        )
         for name, lim in (("x", self.width), ("y", self.height)):
             if lim is not None and int(ev[name].max()) >= lim:
                 raise InputError(
