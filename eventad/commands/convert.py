@@ -1,9 +1,16 @@
-"""`eventad convert IN OUT`: any readable event file -> .npz or DSEC-layout .h5, streamed."""
+"""`eventad convert IN OUT`: any readable event file -> .npz or DSEC-layout .h5, streamed.
+
+With ``--sort-events`` an input whose timestamps go backwards is read whole, sorted stably by
+t and written in time order (without it, such an input is an error naming the first event).
+"""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 from typing import Any
+
+from eventad.commands.events_arg import add_sort_events_argument
 
 HELP = "convert an event file to .npz or DSEC-layout .h5 (by OUT's suffix), streamed"
 
@@ -24,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="sensor height in pixels (when the input does not store it)",
     )
     parser.add_argument("--force", action="store_true", help="replace an existing output file")
+    add_sort_events_argument(parser)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -40,7 +48,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     src = open_events(args.input, args.width, args.height)
     t_first = t_last = None
     with open_writer(out, src.width, src.height) as w:
-        for ev in src.slices():
+        for ev in _slices(src, args.sort_events):
             if t_first is None and len(ev):
                 t_first = int(ev["t"][0])
             w.write(ev)
@@ -58,6 +66,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "t_first_us": t_first,
         "t_last_us": t_last,
     }
+
+
+def _slices(src: Any, sort_events: bool) -> Iterator[Any]:
+    """The source's events in time order: streamed, or (``--sort-events``) read whole,
+    sorted and cut into the reader's chunk size."""
+    if not sort_events:
+        yield from src.slices()
+        return
+    ev = src.read_all(sort_events=True)
+    for i in range(0, len(ev), src.chunk_events):
+        yield ev[i : i + src.chunk_events]
 
 
 def format_human(result: dict[str, Any]) -> str:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 
+from eventad.commands.events_arg import add_sort_events_argument
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
 from eventad.commands.threads_arg import add_threads_argument, apply_threads
@@ -41,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--force", action="store_true", help="replace an existing RUN_DIR")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
@@ -113,6 +115,7 @@ def run(args: argparse.Namespace) -> dict:
         threads=ort_threads,
         score=args.score,
         published_eval=args.published_eval,
+        sort_events=args.sort_events,
     )
 
     from eventad.runtime.progress import from_args

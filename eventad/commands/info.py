@@ -1,9 +1,12 @@
 """`eventad info FILE|BUNDLE`: summary of an event file (streamed) or of a bundle.
 
-An event file: count, time range, x/y extents, polarity balance, event rates; the sensor size
-when the file stores it (or ``--width/--height`` give it), else the summary says it is not
-stored. A bundle folder (one with ``manifest.json``): verified first (every file's sha256),
-then config, precision and size per file, parity figures, MACs and provenance.
+An event file: count, time range, x/y extents, polarity balance, event rates, whether its
+timestamps are in time order (else the first event earlier than the one before it); the sensor
+size when the file stores it (or ``--width/--height`` give it), else the summary says it is not
+stored. A file out of time order has no p99 rate unless ``--sort-events`` (the statistics are
+then those of the events sorted by t). A bundle folder (one with ``manifest.json``): verified
+first (every file's sha256), then config, precision and size per file, parity figures, MACs
+and provenance.
 """
 
 from __future__ import annotations
@@ -11,8 +14,14 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from eventad.commands.events_arg import add_sort_events_argument
+
 HELP = "summarise an event file (count, time range, bounds, rates) or a bundle (verified)"
 
+UNORDERED_NOTE = (
+    "timestamps go backwards: the p99 rate needs time order, and run/eval/profile refuse this "
+    "file; pass --sort-events to summarise (and run) the events sorted by t"
+)
 NOT_STORED_NOTE = (
     "the sensor size is not stored in this file; x/y ranges are the events' extents "
     "(give --width W --height H to check them against a sensor)"
@@ -42,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=10_000,
         help="window for the event-rate statistics in microseconds (10 ms)",
     )
+    add_sort_events_argument(parser)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -50,7 +60,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from eventad.runtime.readers import open_events
 
     if is_bundle(args.file):
-        for flag, v in (("--width", args.width), ("--height", args.height)):
+        for flag, v in (
+            ("--width", args.width),
+            ("--height", args.height),
+            ("--sort-events", args.sort_events or None),
+        ):
             if v is not None:
                 raise InputError(flag, "only applies to event files, not to a bundle")
         return load_bundle(args.file).summary()
@@ -62,10 +76,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.width is not None or args.height is not None:
         src = open_events(args.file, args.width, args.height)  # checks agreement / asks for both
     out: dict[str, Any] = {"kind": "events"}
-    out.update(src.info(window_us=args.window_us))
+    out.update(src.info(window_us=args.window_us, sort_events=args.sort_events))
     out["size_source"] = "stored" if stored else ("given" if src.size_known else "not stored")
+    notes = []
     if not src.size_known:
-        out["note"] = NOT_STORED_NOTE
+        notes.append(NOT_STORED_NOTE)
+    if not out["time_ordered"] and not args.sort_events:
+        notes.append(UNORDERED_NOTE)
+    if notes:
+        out["note"] = "; ".join(notes)
     return out
 
 
@@ -101,10 +120,26 @@ def format_events(result: dict[str, Any]) -> str:
         f"  rate p99      {_num(result['rate_p99_ev_per_s'], ',.0f')} ev/s "
         f"({result['rate_window_us'] / 1000:g} ms windows)",
         f"  ON fraction   {_num(result['on_fraction'], '.4f')}",
+        f"  time order    {_order_line(result)}",
     ]
     if result.get("note"):
         lines.append(f"  note: {result['note']}")
     return "\n".join(lines)
+
+
+def _order_line(result: dict[str, Any]) -> str:
+    """``ordered`` or where the timestamps first go backwards (and how often)."""
+    step = result.get("first_backwards")
+    if step is None:
+        return "ordered (non-decreasing timestamps)"
+    i = step["index"]
+    line = (
+        f"NOT ordered: goes backwards at index {i} (t[{i - 1}] = {step['t_previous_us']} us "
+        f"> t[{i}] = {step['t_us']} us), {result['backward_steps']:,} backward step(s)"
+    )
+    if result.get("sorted"):
+        line += "; statistics of the events sorted by t (--sort-events)"
+    return line
 
 
 def format_bundle(r: dict[str, Any]) -> str:

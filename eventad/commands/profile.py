@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
+from eventad.commands.events_arg import add_sort_events_argument
 from eventad.runtime.errors import InputError
 
 HELP = "budget a bundle against chip profiles (required vs available TOPS, bandwidth, verdict)"
@@ -44,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "and objects per frame): rates measured on it",
     )
     src.add_argument("--rate", type=float, metavar="EV_PER_S", help="a fixed event rate")
+    add_sort_events_argument(parser)
     parser.add_argument(
         "--peak-rate",
         type=float,
@@ -261,7 +263,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.events is not None:
         from eventad.runtime.stream_stats import event_rate_stats
 
-        events, frame_times, clip_objects, clip_fps = _read_stream(args.events, manifest, mpath)
+        events, frame_times, clip_objects, clip_fps = _read_stream(
+            args.events, manifest, mpath, sort_events=args.sort_events
+        )
         if args.objects is None and clip_objects is not None:
             objects, objects_source = (
                 clip_objects,
@@ -314,16 +318,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return report
 
 
-def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
+def _read_stream(path: str, manifest: dict[str, Any], mpath: Path, *, sort_events: bool = False):
     """(events, frame times, mean objects per frame, fps) of a clip folder; (events, None, None,
-    None) of an events file."""
+    None) of an events file. ``sort_events``: sort events that go back in time (stably by t)."""
     width, height = _sensor(manifest, mpath)
     if Path(path).is_dir():
         import numpy as np
 
         from eventad.runtime.clip import read_clip
 
-        clip = read_clip(path)
+        clip = read_clip(path, sort_events=sort_events)
         objects = (
             float(np.mean([len(clip.boxes_at_frame(i)[0]) for i in range(clip.n_frames)]))
             if clip.n_frames
@@ -332,7 +336,7 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
         return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
     from eventad.runtime.readers.npz import read_npz
 
-    return read_npz(path, width, height), None, None, None
+    return read_npz(path, width, height, sort_events=sort_events), None, None, None
 
 
 def _measure_async(args: argparse.Namespace, events, frame_times, options):
@@ -438,7 +442,7 @@ def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
         from eventad.runtime.calibrate import clip_window
         from eventad.runtime.clip import read_clip
 
-        events = read_clip(args.clip).events
+        events = read_clip(args.clip, sort_events=args.sort_events).events
         window = clip_window(events, (bundle or int8_bundle).manifest["graph"]["window_us"])
         if bundle is not None:  # the asynchronous runtime is float only
             from eventad.runtime.calibrate_async import measure_async

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
+from eventad.commands.events_arg import add_sort_events_argument
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
 from eventad.commands.threads_arg import add_threads_argument, apply_threads
@@ -22,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fps", type=float, default=20.0, help="window rate without frames (default 20)"
     )
     p.add_argument("--out", help="scores JSONL path (default: none)")
+    add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
@@ -96,6 +98,7 @@ def run(args: argparse.Namespace) -> dict:
         frames=args.frames,
         boxes=args.boxes,
         fps=args.fps,
+        sort_events=args.sort_events,
     )
     backend = OnnxBackend(bundle, threads=apply_threads(args))
 
