@@ -19,10 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv: list[str] | None = None) -> int:
     from eventad.commands import bench_eval
+    from eventad.commands.global_flags import add_global_flags
     from eventad.runtime.atomic import atomic_path
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     bench_eval.add_arguments(p)
+    add_global_flags(p, top_level=True)  # --quiet (and --json, which changes nothing here)
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "eval.json")
     args = p.parse_args(argv)
     results = bench_eval.run(args)

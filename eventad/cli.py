@@ -5,7 +5,9 @@ Each subcommand is a module in ``eventad/commands/`` with ``HELP`` (one line),
 Modules stay light to import; heavy imports (torch, onnxruntime) happen inside ``run``.
 
 Exit codes: 0 success, 2 bad input or usage (one message on stderr), 1 internal error.
-``--json`` prints one JSON object on stdout; progress goes to stderr. With ``--json`` a failure
+``--json`` prints one JSON object on stdout; progress goes to stderr (none with ``--quiet``).
+Both are every command's flags and go before or after the command's name
+(eventad/commands/global_flags.py). With ``--json`` a failure
 prints one object too, ``{"error": {"message", "source", "field", "exit_code"}}``, besides the
 message on stderr, so scripts never parse stderr.
 """
@@ -21,6 +23,7 @@ import traceback
 from collections.abc import Sequence
 
 from eventad import __version__
+from eventad.commands.global_flags import add_global_flags
 from eventad.runtime.errors import EventADError
 
 # name -> module; order is the order shown by --help
@@ -70,11 +73,12 @@ def _available() -> dict[str, object]:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="eventad", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"eventad-deploy {__version__}")
+    add_global_flags(parser, top_level=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, mod in _available().items():
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-        p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+        add_global_flags(p)
         p.set_defaults(_module=mod)
     return parser
 
@@ -91,7 +95,8 @@ def error_object(
 
 
 def _wants_json(argv: Sequence[str]) -> bool:
-    """``--json`` among the options (before a ``--`` end-of-options marker)."""
+    """``--json`` among the options (before a ``--`` end-of-options marker), on either side
+    of the command's name: a usage error is reported as JSON too."""
     for a in argv:
         if a == "--":
             return False

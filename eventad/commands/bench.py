@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from eventad.commands.global_flags import add_global_flags
 from eventad.commands.providers import add_providers_argument, apply_providers
 
 HELP = (
@@ -33,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         mod.add_arguments(sp)
         if not any(a.dest == "providers" for a in sp._actions):
             add_providers_argument(sp)
-        sp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+        add_global_flags(sp)
 
 
 def run(args: argparse.Namespace) -> dict:

@@ -67,7 +67,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         help="onnxruntime threads of the serial run (0: its default, as eventad eval)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def _dataset(work: Path, n: int, frames: int, log) -> Path:

@@ -329,7 +329,8 @@ def run(args: argparse.Namespace) -> dict:
     from eventad.runtime.int8 import set_integer_matmul_threads
 
     def log(s: str) -> None:
-        print(s, file=sys.stderr, flush=True)
+        if not getattr(args, "quiet", False):
+            print(s, file=sys.stderr, flush=True)
 
     work = args.work or Path(tempfile.mkdtemp(prefix="eventad-bench-quantize-"))
     work.mkdir(parents=True, exist_ok=True)

@@ -37,18 +37,20 @@ def default_checkpoint(config: str) -> Path | None:
     return path if path.is_file() else None
 
 
-def _invoke(argv: list[str]) -> dict:
-    """Run a subcommand in-process through the CLI's own parser; returns its JSON result."""
+def _invoke(argv: list[str], quiet: bool = False) -> dict:
+    """Run a subcommand in-process through the CLI's own parser; returns its JSON result.
+    ``quiet``: pass ``--quiet`` on (no progress bars on stderr)."""
     from eventad.cli import build_parser
 
-    args = build_parser().parse_args([*argv, "--json"])
+    args = build_parser().parse_args([*argv, "--json", *(["--quiet"] if quiet else [])])
     return args._module.run(args)
 
 
 def run(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    quiet = args.json or args.quiet
+    say = (lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     steps = {}
     t0 = time.perf_counter()
 
@@ -65,18 +67,21 @@ def run(args: argparse.Namespace) -> dict:
             "--out",
             str(out / "clip"),
             "--force",
-        ]
+        ],
+        args.quiet,
     )
     say(f"[2/4] exporting config '{args.config}' -> {out / 'bundle'}")
     ckpt = args.checkpoint or (None if args.random_init else default_checkpoint(args.config))
     src = [str(ckpt)] if ckpt else ["--random-init", "--seed", str(args.seed)]
     say(f"      model: {ckpt or f'seeded random init (seed {args.seed})'}")
     steps["export"] = _invoke(
-        ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"]
+        ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"],
+        args.quiet,
     )
     say("[3/4] running the bundle over the clip (onnxruntime + numpy LUT graph layers)")
     steps["run"] = _invoke(
-        ["run", str(out / "bundle"), str(out / "clip"), "--out", str(out / "scores.jsonl")]
+        ["run", str(out / "bundle"), str(out / "clip"), "--out", str(out / "scores.jsonl")],
+        args.quiet,
     )
     say("[4/4] capacity on the chip profiles (work from the async runtime's counters, 0.5 s)")
     steps["profile"] = _invoke(
@@ -90,7 +95,8 @@ def run(args: argparse.Namespace) -> dict:
             "--measure-async",
             "--measure-seconds",
             "0.5",
-        ]
+        ],
+        args.quiet,
     )
     return {"out": str(out), "wall_s": round(time.perf_counter() - t0, 2), **steps}
 

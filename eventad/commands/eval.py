@@ -41,7 +41,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="write the run folder: summary.json, clips.json, scores.jsonl, latency.json",
     )
     p.add_argument("--force", action="store_true", help="replace an existing RUN_DIR")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)

@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> dict:
     require_module("onnx", "export")
     from eventad.export.exporter import PARITY_ATOL, PARITY_RTOL, export_bundle
 
-    log = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr))
+    quiet = args.json or args.quiet  # progress lines only; warnings below go out regardless
+    log = (lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr))
     cfg, ckpt, config_report = _config(args, log)
     manifest = export_bundle(
         cfg,

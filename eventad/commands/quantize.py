@@ -102,7 +102,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="folder caching the fp32 bundle's end-to-end evaluation across runs",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--force", action="store_true", help="replace an existing --out folder")
     from eventad.commands.eval import add_engine_arguments
 

@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> dict:
     backend = OnnxBackend(bundle, threads=apply_threads(args))
 
     def progress(i: int, n: int) -> None:
-        if not args.json:
+        if not (args.json or args.quiet):
             print(f"\rframe {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
     if args.published_eval and args.mode == "async":

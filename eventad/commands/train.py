@@ -59,7 +59,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="torch threads of the main process (default 1; see docs/training.md)",
     )
     p.add_argument("--force", action="store_true", help="replace an existing checkpoint")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> dict:
