@@ -223,8 +223,11 @@ def test_npz_variants(tmp_path):
         np.testing.assert_array_equal(read_npz(tmp_path / name, W, H), ev)
     data = (tmp_path / "a.npy").read_bytes()
     (tmp_path / "short.npy").write_bytes(data[:-13])  # one event short of the header's count
-    with pytest.raises(InputError, match="does not match its header"):
+    with pytest.raises(InputError, match="truncated: the array data holds 899 of the 900 events"):
         open_events(tmp_path / "short.npy", W, H)
+    (tmp_path / "long.npy").write_bytes(data + b"\0" * 5)  # bytes beyond the header's count
+    with pytest.raises(InputError, match="does not match its header"):
+        open_events(tmp_path / "long.npy", W, H)
 
 
 # -- sensor size ------------------------------------------------------------------------------

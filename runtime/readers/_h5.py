@@ -7,6 +7,7 @@ h5py can only decode them once the plugin filters are registered.
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,20 @@ from eventad.runtime.errors import InputError
 
 # what h5py / libhdf5 raise on unreadable, truncated or corrupt input
 H5_ERRORS = (OSError, KeyError, ValueError, RuntimeError, TypeError, IndexError, AttributeError)
+# libhdf5's words for a file shorter than its superblock says: "truncated file: eof = N, ...
+# stored_eof = M"
+_TRUNCATED = re.compile(r"truncated file: eof = (\d+).*?stored_eof = (\d+)")
+
+
+def h5_error(path: str | Path, exc: BaseException, what: str = "HDF5 file") -> InputError:
+    """The InputError of an h5py/HDF5 failure; a truncated file says so, with both sizes."""
+    m = _TRUNCATED.search(str(exc))
+    if m:
+        have, want = int(m.group(1)), int(m.group(2))
+        return InputError(
+            path, f"truncated {what}: {have:,} of the {want:,} bytes its superblock declares"
+        )
+    return InputError(path, f"unreadable {what} ({type(exc).__name__}: {exc})")
 
 
 @contextlib.contextmanager
@@ -25,7 +40,7 @@ def h5_errors(path: str | Path, what: str = "HDF5 file") -> Iterator[None]:
     except InputError:
         raise
     except H5_ERRORS as exc:
-        raise InputError(path, f"unreadable {what} ({type(exc).__name__}: {exc})") from None
+        raise h5_error(path, exc, what) from None
 
 
 def open_h5(path: str | Path) -> Any:

@@ -53,8 +53,12 @@ def check_header(path: Path) -> None:
             raise bad("offset outside the header")
         return struct.unpack_from("<I", buf, off)[0]
 
-    if len(buf) != size or size < 8:
-        raise bad(f"{len(buf)} of {size} bytes")
+    if len(buf) < size:
+        raise InputError(
+            path, f"truncated AEDAT4 header ({len(buf)} of {size} bytes)", field="IOHeader"
+        )
+    if size < 8:
+        raise bad(f"{size} bytes")
     table = u32(0)
     vtable = table - struct.unpack_from("<i", buf, table)[0] if table <= len(buf) - 4 else -1
     if not 0 <= vtable <= len(buf) - 4:

@@ -34,6 +34,7 @@ from eventad.runtime.readers.base import EventSource, resolve_size
 
 REQUIRED_FIELDS = ("x", "y", "t", "p")
 SIZE_KEY = "sensor_size"
+ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")  # a zip's first bytes (local header, empty zip)
 # what np.load / zipfile / zlib raise on corrupt or truncated files
 LOAD_ERRORS = (
     ValueError,
@@ -113,6 +114,27 @@ def to_event_array(arr: np.ndarray, source: str | Path, *, first_index: int = 0)
     return out
 
 
+def _starts_like_zip(path: Path) -> bool:
+    """Whether ``path`` begins with a zip signature (an .npz), whole or not."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(4) in ZIP_MAGICS
+    except OSError:
+        return False
+
+
+def zip_error(path: Path, detail: object) -> InputError:
+    """The InputError of an .npz whose zip structure is cut short or damaged."""
+    return InputError(path, f"truncated or corrupt zip archive (.npz): {detail}")
+
+
+def _missing_directory(path: Path) -> InputError:
+    """`zip_error` for a file that starts like a zip but has no central directory."""
+    size = path.stat().st_size
+    detail = f"no zip central directory at the end of its {size:,} bytes (cut short?)"
+    return zip_error(path, detail)
+
+
 def _pick_key(path: Path, keys: list[str]) -> str:
     if "events" in keys:
         return "events"
@@ -148,6 +170,10 @@ def read_npz(path: str | Path, width: int, height: int, *, sort_events: bool = F
     try:
         loaded = np.load(path, allow_pickle=False)
     except LOAD_ERRORS as exc:
+        if _starts_like_zip(path):
+            if not zipfile.is_zipfile(path):
+                raise _missing_directory(path) from None
+            raise zip_error(path, exc) from None
         raise InputError(path, f"not a readable .npy/.npz file ({exc})") from None
     if isinstance(loaded, np.lib.npyio.NpzFile):
         with loaded:
@@ -155,7 +181,7 @@ def read_npz(path: str | Path, width: int, height: int, *, sort_events: bool = F
             try:
                 arr = loaded[key]
             except LOAD_ERRORS as exc:
-                raise InputError(path, f"corrupt array ({exc})", field=key) from None
+                raise zip_error(path, f"member {key}.npy: {exc}") from None
     else:
         arr = loaded
     if arr.ndim != 1:
@@ -225,6 +251,8 @@ class NpzSource(EventSource):
             is_zip = zipfile.is_zipfile(path)
         except OSError as exc:
             raise InputError(path, f"cannot read ({exc})") from None
+        if not is_zip and _starts_like_zip(path):
+            raise _missing_directory(path)
         if is_zip:
             try:
                 with zipfile.ZipFile(path) as zf:
@@ -235,11 +263,21 @@ class NpzSource(EventSource):
             except InputError:
                 raise
             except LOAD_ERRORS as exc:
-                raise InputError(path, f"not a readable .npz file ({exc})") from None
+                raise zip_error(path, exc) from None
         with self._open() as fh:
             shape, dtype = _read_header(path, fh)
             header_end = fh.tell()
         data_bytes = self._stored_size() - header_end
+        if data_bytes < shape[0] * dtype.itemsize:
+            have = data_bytes // dtype.itemsize
+            raise InputError(
+                path,
+                f"truncated: the array data holds {have:,} of the {shape[0]:,} events its "
+                "header declares",
+                field="events",
+                expected=f"{shape[0]} x {dtype.itemsize} = {shape[0] * dtype.itemsize} bytes",
+                got=f"{data_bytes} bytes",
+            )
         if data_bytes != shape[0] * dtype.itemsize:
             raise InputError(
                 path,
@@ -327,6 +365,8 @@ class NpzSource(EventSource):
                 try:
                     buf = fh.read(k * size)
                 except LOAD_ERRORS as exc:
+                    if self._member is not None:  # a bad CRC, a cut deflate stream
+                        raise zip_error(self.path, f"member {self._member}: {exc}") from None
                     raise InputError(
                         self.path, f"corrupt array data ({exc})", field="events"
                     ) from None

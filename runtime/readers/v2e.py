@@ -152,11 +152,14 @@ class V2eTextSource(EventSource):
             n_lines = block.count(b"\n") + (0 if block.endswith(b"\n") else 1)
         tokens = block.split()
         if len(tokens) != 4 * n_lines:
-            for k, ln in enumerate(block.splitlines()):
+            lines = block.splitlines()
+            for k, ln in enumerate(lines):
                 if len(ln.split()) != 4:
+                    cut = k == len(lines) - 1 and not block.endswith(b"\n")  # the file's end
                     raise InputError(
                         self.path,
-                        f"line near {line_no + k}",
+                        f"line near {line_no + k}"
+                        + (": truncated (the file ends inside this line)" if cut else ""),
                         expected="4 values 't_seconds x y p'",
                         got=repr(ln[:60].decode("latin-1")),
                     )
