@@ -1,7 +1,9 @@
 """`eventad bench budget`: does the budget model predict what the runtime achieves here?
 
 Per config (default tiny and paper, random-init bundles exported into a temp folder unless given
-with --bundle CONFIG=DIR), in one process:
+with --bundle CONFIG=DIR; any built-in config, runtime/configs/*.toml), in one process, on a
+clip at the bundle's own sensor size (simulated once per size: rush-out, seed 0, --sim-frames
+frames; or --clip, which must match every config's sensor):
 
 1. calibrate this host with that bundle (runtime/calibrate.py; with async, also
    runtime/calibrate_async.py) before the runs and again after them; the host profile takes the
@@ -40,13 +42,23 @@ from eventad.runtime.errors import InputError
 
 HELP = "predicted (budget + host calibration) vs measured events/s of the batch runtime"
 TARGET_ERROR = 0.15
+SIM_FRAMES = 60  # the simulator's default clip: 3 s at 20 fps
+MIN_SIM_FRAMES = 30  # rush-out needs 1.5 s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--clip",
         metavar="DIR",
-        help="simulated clip folder (default: simulate rush-out, seed 0, in a temp dir)",
+        help="simulated clip folder at every config's sensor size (default: simulate "
+        "rush-out, seed 0, at each config's sensor size, in a temp dir)",
+    )
+    p.add_argument(
+        "--sim-frames",
+        type=int,
+        default=SIM_FRAMES,
+        help=f"frames of each simulated clip (default {SIM_FRAMES}; rush-out needs >= "
+        f"{MIN_SIM_FRAMES} at 20 fps); with --frames, what keeps a run small",
     )
     p.add_argument(
         "--bundle",
@@ -98,6 +110,45 @@ def _bundles(args: argparse.Namespace, configs: list[str], tmp: Path) -> dict[st
             given[c] = tmp / f"bundle-{c}"
             _cli("export", "--random-init", "--config", c, "--out", str(given[c]))
         out[c] = given[c]
+    return out
+
+
+def _sensor(bundle) -> tuple[int, int]:
+    """(width, height) of a bundle's config."""
+    return bundle.config.sensor.width, bundle.config.sensor.height
+
+
+def _clips(args: argparse.Namespace, bundles: dict[str, Any], tmp: Path) -> dict[str, Any]:
+    """config -> its clip: ``--clip`` (checked against every config's sensor), else one
+    simulated rush-out clip (seed 0, ``--sim-frames``) per distinct sensor size."""
+    from eventad.runtime.clip import read_clip
+
+    if args.clip:
+        clip = read_clip(args.clip)
+        for config, bundle in bundles.items():
+            if (clip.width, clip.height) != _sensor(bundle):
+                w, h = _sensor(bundle)
+                raise InputError(
+                    Path(args.clip) / "clip.json",
+                    f"clip sensor differs from config {config}'s",
+                    field="sensor",
+                    expected=f"{w}x{h} (or leave --clip out: a clip is simulated per sensor size)",
+                    got=f"{clip.width}x{clip.height}",
+                )
+        return dict.fromkeys(bundles, clip)
+    by_size: dict[tuple[int, int], Any] = {}
+    out = {}
+    for config, bundle in bundles.items():
+        w, h = _sensor(bundle)
+        if (w, h) not in by_size:
+            clip_dir = tmp / f"clip-{w}x{h}"
+            _cli(
+                "simulate", "--scenario", "rush-out", "--seed", "0", "--frames",
+                str(args.sim_frames), "--width", str(w), "--height", str(h),
+                "--out", str(clip_dir), "--quiet",
+            )  # fmt: skip
+            by_size[w, h] = read_clip(clip_dir)
+        out[config] = by_size[w, h]
     return out
 
 
@@ -411,7 +462,7 @@ def _trial(
 
 def _one(
     config: str,
-    folder: Path,
+    bundle,
     clip,
     frames: int,
     quick: bool,
@@ -425,14 +476,17 @@ def _one(
     prediction error is reported, every trial's error is listed (``errors``)."""
     import numpy as np
 
-    from eventad.runtime.bundle import load_bundle
-
-    bundle = load_bundle(folder)
     trials = [
         _trial(config, bundle, clip, frames, quick, tmp, modes, micro_batch_ms, head_rate_ms)
         for _ in range(repeats)
     ]
-    out: dict[str, Any] = {"config": config, "bundle": str(folder), "repeats": repeats}
+    out: dict[str, Any] = {
+        "config": config,
+        "bundle": str(bundle.path),
+        "sensor": "{}x{}".format(*_sensor(bundle)),
+        "clip_events": int(clip.events.size),
+        "repeats": repeats,
+    }
     for mode in modes:
         errs = [t[mode]["prediction_error"] for t in trials]
         k = int(np.argsort(errs)[(len(errs) - 1) // 2])  # the median trial (lower for even n)
@@ -455,7 +509,7 @@ def _one(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.bundle import load_bundle
 
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     if not configs:
@@ -468,18 +522,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     micro_batch_ms, head_rate_ms = cadence(args)
     if args.repeats < 1:
         raise InputError("--repeats", "", expected=">= 1", got=args.repeats)
+    if not args.clip and args.sim_frames < MIN_SIM_FRAMES:
+        raise InputError(
+            "--sim-frames",
+            "rush-out needs 1.5 s",
+            expected=f">= {MIN_SIM_FRAMES}",
+            got=args.sim_frames,
+        )
     with tempfile.TemporaryDirectory(prefix="eventad-bench-budget-") as d:
         tmp = Path(d)
-        clip_dir = Path(args.clip) if args.clip else tmp / "clip"
-        if not args.clip:
-            _cli("simulate", "--scenario", "rush-out", "--seed", "0", "--out", str(clip_dir))
-        clip = read_clip(clip_dir)
-        bundles = _bundles(args, configs, tmp)
+        bundles = {c: load_bundle(f) for c, f in _bundles(args, configs, tmp).items()}
+        clips = _clips(args, bundles, tmp)
         results = [
             _one(
                 c,
                 bundles[c],
-                clip,
+                clips[c],
                 args.frames,
                 args.quick_calibration,
                 tmp,
@@ -492,7 +550,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         ]
     return {
         "kind": "budget",
-        "clip": str(args.clip or "simulated rush-out seed 0"),
+        "clip": str(
+            args.clip or f"simulated rush-out seed 0, {args.sim_frames} frames, per sensor"
+        ),
         "target_error": TARGET_ERROR,
         "configs": {r["config"]: r for r in results},
         "note": "host profile from calibration kernels only; nothing fitted to the run",
