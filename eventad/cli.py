@@ -132,13 +132,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = mod.run(args)
     except EventADError as exc:
+        text = _message(exc, args)
         err = error_object(
-            str(exc),
+            text,
             exc.exit_code,
             source=getattr(exc, "source", None),
             field=getattr(exc, "field", None),
         )
-        return _fail(args.json, f"{name}: error: {exc}", err)
+        return _fail(args.json, f"{name}: error: {text}", err)
     except KeyboardInterrupt:
         return _fail(args.json, f"{name}: interrupted", error_object("interrupted", 130))
     except Exception as exc:  # internal error: short message, traceback on stderr
@@ -152,6 +153,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(fmt(result))
     # a command whose result is a verdict (eventad verify) says so with "exit_code"
     return int(result.get("exit_code", 0)) if isinstance(result, dict) else 0
+
+
+def _message(exc: EventADError, args: argparse.Namespace) -> str:
+    """The error's message for this command: an events file out of time order ends with
+    'pass --sort-events', unless the command has no --sort-events (train, quantize): then
+    with the way to sort a copy (eventad convert)."""
+    from eventad.runtime.events import CONVERT_HINT, SORT_HINT
+
+    text = str(exc)
+    if getattr(exc, "hint", None) == SORT_HINT and not hasattr(args, "sort_events"):
+        return text[: -len(SORT_HINT)] + CONVERT_HINT
+    return text
 
 
 def _json_default(obj: object) -> object:

@@ -51,6 +51,7 @@ class InputError(EventADError, ValueError):
         super().__init__(": ".join(parts))
         self.source = None if source is None else str(source)
         self.field = field
+        self.hint = hint
 
 
 class ChecksumError(InputError):

@@ -20,6 +20,10 @@ from eventad.runtime.errors import InputError
 
 EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "i1")])
 SORT_HINT = "pass --sort-events to sort them"
+# the same advice for a command without --sort-events (train, quantize): sort a copy first
+CONVERT_HINT = (
+    "this command does not sort: write a sorted copy with eventad convert IN OUT --sort-events"
+)
 
 
 @dataclass(frozen=True)

@@ -298,3 +298,22 @@ def test_convert_refuses_then_writes_sorted(clips, tmp_path, capsys):
     assert main(["convert", str(bad), str(tmp_path / "a.h5"), "--sort-events"]) == 0
     got = open_events(tmp_path / "a.h5").read_all()
     np.testing.assert_array_equal(got, np.load(clip / "events.npz")["events"])
+
+
+def test_commands_without_sort_events_point_to_convert(tiny_bundle, clips, tmp_path, capsys):
+    """quantize (and train) read clips too but cannot sort: the hint says how to sort a copy."""
+    _, bad, i, _ = clips
+    capsys.readouterr()
+    argv = ["quantize", str(tiny_bundle), "--calib", str(bad), "--out", str(tmp_path / "q")]
+    assert main([*argv, "--quiet", "--json"]) == 2
+    out, err = capsys.readouterr()
+    line = err.strip().splitlines()[-1]
+    assert f"{bad / 'events.npz'}: t: timestamps go backwards at index {i} " in line
+    assert line.endswith(
+        "expected non-decreasing times; this command does not sort: write a sorted copy with "
+        "eventad convert IN OUT --sort-events"
+    )
+    assert "--sort-events to sort them" not in line
+    assert json.loads(out)["error"]["message"] == line.removeprefix("eventad quantize: error: ")
+    assert main([*argv, "--sort-events"]) == 2  # and it is not a quantize flag
+    assert "unrecognized arguments: --sort-events" in capsys.readouterr().err
