@@ -205,14 +205,16 @@ class _Conv:
         missing = np.unique(off[sl < 0])
         if missing.size:
             if self.n_cached + missing.size > self.max_entries:
-                # full: keep the cached offsets this request uses (compacted), drop the others
                 wanted = np.unique(off)
+                if 1 + wanted.size > self.max_entries:  # more offsets than the cache holds
+                    return self._one_off(key, is_root, wanted, macs)
+                # full: keep the cached offsets this request uses (compacted), drop the others
                 have = wanted[self.slot[wanted] >= 0]
                 self.cache[1 : 1 + have.size] = self.cache[self.slot[have]]
                 self.slot[:] = -1
                 self.slot[have] = np.arange(1, 1 + have.size)
                 self.n_cached = 1 + have.size
-            need = self.n_cached + missing.size
+            need = self.n_cached + missing.size  # <= max_entries (else _one_off above)
             if need > self.cache.shape[0]:
                 cap = self.cache.shape[0]
                 while cap < need:
@@ -221,24 +223,47 @@ class _Conv:
                 grown = np.zeros((cap, self.c_in, self.c_out), np.float32)
                 grown[: self.n_cached] = self.cache[: self.n_cached]
                 self.cache = grown
-            r = self.w.radius
-            mdx, mdy = missing // self.side - r, missing % self.side - r
-            index, weight = spline_basis(
-                edge_attributes(mdx, mdy, self.width, self.height, self.w.max_offset),
-                self.w.kernel_size,
-            )
-            # W = sum_j B_j W_k(j) per offset, float64 in a fixed order (bit-equal to the einsum
-            # it replaces, and independent of which offsets are built together)
-            build = _ik.basis_weights
-            if missing.size >= 512 and threads.apply() > 1:  # offsets independent: same bits
-                build = _ik.basis_weights_parallel
-            build(index, weight, self.kernel64, self.cache[self.n_cached : need])
+            self._build(missing, self.cache[self.n_cached : need], macs)
             self.slot[missing] = np.arange(self.n_cached, need)
             self.n_cached = need
-            macs.add(f"{self.key}.lutbuild", missing.size * 4 * self.c_in * self.c_out)
         widx = np.zeros(key.size, np.int64)  # entry 0 of the cache is the root weight
         widx[~is_root] = self.slot[off]
         return widx, self.cache
+
+    def _build(self, offsets: np.ndarray, out: np.ndarray, macs: MacCounter) -> None:
+        """W(dx, dy) of the LUT keys ``offsets`` into ``out`` [len(offsets), C_in, C_out]."""
+        if out.shape[0] != offsets.size:  # the kernels do not check bounds
+            raise ValueError(f"{out.shape[0]} rows for {offsets.size} offsets")
+        r = self.w.radius
+        mdx, mdy = offsets // self.side - r, offsets % self.side - r
+        index, weight = spline_basis(
+            edge_attributes(mdx, mdy, self.width, self.height, self.w.max_offset),
+            self.w.kernel_size,
+        )
+        # W = sum_j B_j W_k(j) per offset, float64 in a fixed order (bit-equal to the einsum
+        # it replaces, and independent of which offsets are built together)
+        build = _ik.basis_weights
+        if offsets.size >= 512 and threads.apply() > 1:  # offsets independent: same bits
+            build = _ik.basis_weights_parallel
+        build(index, weight, self.kernel64, out)
+        macs.add(f"{self.key}.lutbuild", offsets.size * 4 * self.c_in * self.c_out)
+
+    def _one_off(
+        self, key: np.ndarray, is_root: np.ndarray, wanted: np.ndarray, macs: MacCounter
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(index, table) of a request with more distinct offsets (``wanted``, sorted) than the
+        cache holds: a table of this request only (entry 0 the root weight, then ``wanted``),
+        cached offsets copied, the others built; the cache is left as it was."""
+        table = np.empty((1 + wanted.size, self.c_in, self.c_out), np.float32)
+        table[0] = self.cache[0]
+        cached = self.slot[wanted] >= 0
+        table[1:][cached] = self.cache[self.slot[wanted[cached]]]
+        built = np.empty((int((~cached).sum()), self.c_in, self.c_out), np.float32)
+        self._build(wanted[~cached], built, macs)
+        table[1:][~cached] = built
+        widx = np.zeros(key.size, np.int64)
+        widx[~is_root] = 1 + np.searchsorted(wanted, key[~is_root])
+        return widx, table
 
     def apply(
         self,

@@ -597,6 +597,42 @@ def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng
         assert small.n_cached <= small.max_entries
 
 
+def test_kernel_mode_request_larger_than_the_offset_cache(net, rng):
+    """One request with more distinct offsets than the cache holds (dagr-l's 128x128 layers
+    hold 256 in 16 MiB; a pooled level asks for more): a table of that request only, equal to
+    an unbounded cache's weights; cached offsets are not rebuilt, the cache is unchanged.
+    Before, the build wrote past the end of the cache (a segfault in `eventad bench budget
+    --configs dagr-l`)."""
+    from eventad.runtime.incremental_gnn import MacCounter, _Conv
+
+    w = net.stages[1].conv_a
+    ci, co = w.root.shape
+    p = net.params
+    small = _Conv(w, "t", p.width, p.height, cache_bytes=40 * 4 * ci * co)  # 40 entries
+    big = _Conv(w, "t", p.width, p.height)
+    side = 2 * w.radius + 1
+    assert side * side > 150
+    macs = MacCounter()
+    first = rng.choice(side * side, 20, replace=False)
+    small.weights_of_keys(first, macs)  # 20 offsets cached
+    slot, n_cached = small.slot.copy(), small.n_cached
+    key = np.concatenate([rng.choice(side * side, 150, replace=False), first[:5], [-1, -1]])
+    rng.shuffle(key)
+    built0 = macs.counts["t.lutbuild"]
+    idx_s, tab_s = small.weights_of_keys(key, macs)
+    idx_b, tab_b = big.weights_of_keys(key, MacCounter())
+    np.testing.assert_array_equal(tab_s[idx_s], tab_b[idx_b])
+    np.testing.assert_array_equal(tab_s[idx_s[key < 0]], np.broadcast_to(w.root, (2, ci, co)))
+    n_new = np.setdiff1d(key[key >= 0], first).size
+    assert macs.counts["t.lutbuild"] - built0 == n_new * 4 * ci * co
+    assert small.n_cached == n_cached and np.array_equal(small.slot, slot)
+    built = macs.counts["t.lutbuild"]
+    idx_s, tab_s = small.weights_of_keys(first, macs)  # the cache still serves, unrebuilt
+    idx_b, tab_b = big.weights_of_keys(first, MacCounter())
+    np.testing.assert_array_equal(tab_s[idx_s], tab_b[idx_b])
+    assert macs.counts["t.lutbuild"] == built
+
+
 def test_basis_weight_kernel_is_the_einsum_bit_for_bit(rng):
     from eventad.runtime.incremental_kernels import basis_weights
     from eventad.runtime.spline import spline_basis
