@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    quiet = args.json or args.quiet
+    say = (lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     steps = {}
     t0 = time.perf_counter()
 
@@ -64,14 +65,16 @@ def run(args: argparse.Namespace) -> dict:
             "--out",
             str(out / "clip"),
             "--force",
-        ]
+        ],
+        args.quiet,
     )
     say(f"[2/5] exporting config '{args.config}' -> {out / 'bundle'}")
     ckpt = args.checkpoint or (None if args.random_init else default_checkpoint(args.config))
     src = [str(ckpt)] if ckpt else ["--random-init", "--seed", str(args.seed)]
     say(f"      model: {ckpt or f'seeded random init (seed {args.seed})'}")
     steps["export"] = invoke(
-        ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"]
+        ["export", *src, "--config", args.config, "--out", str(out / "bundle"), "--force"],
+        args.quiet,
     )
     say("[3/5] running the bundle over the clip (onnxruntime + numpy LUT graph layers)")
     steps["run"] = invoke(
@@ -83,7 +86,8 @@ def run(args: argparse.Namespace) -> dict:
             str(out / "scores.jsonl"),
             "--latency-out",
             str(out / "latency.json"),
-        ]
+        ],
+        args.quiet,
     )
     say("[4/5] capacity on the chip profiles (work from the async runtime's counters, 0.5 s)")
     steps["profile"] = invoke(
@@ -97,7 +101,8 @@ def run(args: argparse.Namespace) -> dict:
             "--measure-async",
             "--measure-seconds",
             "0.5",
-        ]
+        ],
+        args.quiet,
     )
     say(f"[5/5] writing the report -> {out / 'report.html'}")
     steps["report"] = _report(out, steps["profile"])

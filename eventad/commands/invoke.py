@@ -6,9 +6,10 @@ from __future__ import annotations
 from typing import Any
 
 
-def invoke(argv: list[str]) -> dict[str, Any]:
-    """``eventad ARGV --json`` in this process; returns the command's result (errors raise)."""
+def invoke(argv: list[str], quiet: bool = False) -> dict[str, Any]:
+    """``eventad ARGV --json`` in this process; returns the command's result (errors raise).
+    ``quiet``: pass ``--quiet`` on (no progress lines on stderr)."""
     from eventad.cli import build_parser
 
-    args = build_parser().parse_args([*argv, "--json"])
+    args = build_parser().parse_args([*argv, "--json", *(["--quiet"] if quiet else [])])
     return args._module.run(args)

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
+from eventad.commands.events_arg import add_sort_events_argument
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
 from eventad.commands.threads_arg import add_threads_argument, apply_threads
@@ -28,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also write every latency sample (ms) as JSON, the run folder's latency.json "
         "layout: per frame and stage (batch), or per update (async; stage 'update')",
     )
+    add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)
     add_scoring_arguments(
@@ -102,11 +104,12 @@ def run(args: argparse.Namespace) -> dict:
         frames=args.frames,
         boxes=args.boxes,
         fps=args.fps,
+        sort_events=args.sort_events,
     )
     backend = OnnxBackend(bundle, threads=apply_threads(args))
 
     def progress(i: int, n: int) -> None:
-        if not args.json:
+        if not (args.json or args.quiet):
             print(f"\rframe {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
     if args.published_eval and args.mode == "async":
