@@ -16,6 +16,7 @@ from typing import Any
 
 from eventad.runtime.errors import InputError
 from eventad.runtime.evaluate import SUMMARY_FILE, read_run
+from eventad.runtime.jsonfile import read_json
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,13 +66,7 @@ def _is_training(data: Any) -> bool:
 
 def read_profile(path: str | Path) -> dict[str, Any]:
     """A chip-profile JSON (`eventad profile --json`); InputError when it is not one."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from None
+    data = read_json(path, want_object=False)
     if not _is_profile(data):
         raise InputError(
             path, "not an `eventad profile --json` output", field="chips", expected="a list"
