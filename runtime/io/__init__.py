@@ -1,0 +1,3 @@
+"""io/: event readers and writers, clip folders, frames, annotations, dataset layouts, run inputs.
+Rooms and what each may import: docs/architecture.md.
+"""

@@ -1,0 +1,3 @@
+"""verify/: stage-by-stage comparison with recorded reference outputs. Rooms and what each may
+import: docs/architecture.md.
+"""
