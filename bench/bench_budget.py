@@ -14,7 +14,7 @@ from pathlib import Path
 
 from eventad.cli import build_parser
 from eventad.commands import bench_budget
-from eventad.runtime.atomic import atomic_path
+from eventad.runtime.core.atomic import atomic_path
 
 
 def main(argv: list[str]) -> int:

@@ -38,15 +38,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clip", action="append", default=[], help="CONFIG=clip folder")
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args(argv)
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.calibrate import (
+    from eventad.runtime.capacity.host_calibration import (
         clip_window,
         measure_graph_stage,
         measure_matmul,
         measure_matmul_int8,
     )
-    from eventad.runtime.clip import read_clip
-    from eventad.runtime.int8 import set_integer_matmul_threads
+    from eventad.runtime.graph.int8_layers import set_integer_matmul_threads
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     set_integer_matmul_threads(1)
     clips = _pairs(args.clip, "--clip")

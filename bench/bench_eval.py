@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv: list[str] | None = None) -> int:
     from eventad.commands import bench_eval
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     bench_eval.add_arguments(p)

@@ -34,10 +34,11 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from eventad.runtime import kernels, threads
-from eventad.runtime.atomic import atomic_path
+from eventad.runtime.core import threads
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.graph import message_kernels as kernels
 
-# The kernel of the commit before the register tiles (runtime/kernels.py `_row`, its serial and
+# The kernel of the commit before the register tiles (runtime/graph/message_kernels.py `_row`, its serial and
 # prange builds and their dispatch), kept here only as the "old" column of the ratio.
 OLD_FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
 
@@ -174,7 +175,7 @@ def old_lut_messages(x, src, dst, rows, table, agg):  # pragma: no cover - compi
 
 def layer_shapes(config: str) -> list[dict]:
     """(name, C_in, C_out, table entries, in-degree) of every conv of a config's graph layers."""
-    from eventad.runtime.config import load_config
+    from eventad.runtime.core.config import load_config
 
     cfg = load_config(config)
     shapes = []
@@ -283,8 +284,8 @@ def bench_launch(repeats: int) -> list[dict]:
 
 def _old_graph_code():
     """Patches restoring the pre-issue-13 batch spline conv (edge order, scatter) in gnn."""
-    from eventad.runtime import gnn
-    from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+    from eventad.runtime.graph import network as gnn
+    from eventad.runtime.graph.spline import edge_attributes, lut_index, spline_basis
 
     def edge_terms(pos, src, dst, w, width, height):
         dx = pos[src, 0] - pos[dst, 0]
@@ -324,9 +325,9 @@ def _old_graph_code():
 
 def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
     from eventad.commands.bench_async import _random_maps
-    from eventad.runtime import gnn
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.graph import network as gnn
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     net = load_bundle(bundle).graph_network()
     ev = read_clip(clip_dir).events
@@ -352,7 +353,7 @@ def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
 
     fns = {"old_1": run_with(old, 1), "new_1": run_with(new, 1), "new_2": run_with(new, 2)}
     best = _best(fns, repeats)
-    from eventad.runtime import graph
+    from eventad.runtime.graph import event_graph as graph
 
     def build_with(k: int, parallel: bool):
         def go():

@@ -26,10 +26,11 @@ def main(argv: list[str]) -> int:
     import bench_kernels as bk
 
     from eventad.commands import bench_async as ba
-    from eventad.runtime import kernels, threads
-    from eventad.runtime.atomic import atomic_path
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.core import threads
+    from eventad.runtime.core.atomic import atomic_path
+    from eventad.runtime.graph import message_kernels as kernels
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("bundle")

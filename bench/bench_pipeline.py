@@ -5,7 +5,7 @@
 
 ``--mode async``: the asynchronous loop (`run_clip_async`, max speed, 5 ms micro-batches, head
 ticks every 5 ms) with ``overlap_frames`` off and on (the CNN beside the graph updates,
-runtime/realtime.py), alternating the same way: the JSON holds the wall seconds and events/s of
+runtime/loops/realtime.py), alternating the same way: the JSON holds the wall seconds and events/s of
 every pass, whether every row was identical, and the p50 update latency and CNN wait.
 
 Without ``--bundle``/``--clip``: a random-init bundle of ``--config`` and a rush-out clip at its
@@ -14,7 +14,7 @@ sensor size, made in a temporary folder (the bench async helpers).
 ``run_clip(..., pipeline=False)`` and ``pipeline=True`` alternate ``--repeats`` times in one
 process on the same backend (after one warm-up pass); the JSON holds frames/s of every pass,
 whether the rows were identical, and the p50 stage latencies of the last pipelined pass
-(``period``: wall time between consecutive frames' results; runtime/pipeline.py).
+(``period``: wall time between consecutive frames' results; runtime/loops/batch.py).
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.clip import read_clip
-from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.io.clip_folders import read_clip
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
 
 
 def main(argv: list[str]) -> int:
@@ -95,7 +95,7 @@ def measure_async(args: argparse.Namespace, b, clip, backend) -> int:
     """``overlap_frames`` off and on, alternating; writes ``args.out``."""
     import numpy as np
 
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async
 
     def once(overlap: bool):
         return run_clip_async(clip, backend, b.config, RealtimeOptions(overlap_frames=overlap))

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.readers import open_events, write_dsec
-from eventad.runtime.readers.npz import write_npz
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.io.readers import open_events, write_dsec
+from eventad.runtime.io.readers.npz import write_npz
 
 W, H = 640, 480
 SLICE = 100_000

@@ -18,9 +18,9 @@ def main(argv: list[str]) -> int:
     import numpy as np
 
     from eventad.commands import bench_async as ba
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
-    from eventad.runtime.incremental import IncrementalGNN, batch_macs
+    from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     net = load_bundle(argv[0]).graph_network()
     ev = read_clip(argv[1]).events

@@ -16,8 +16,8 @@ import sys
 
 def main(argv: list[str]) -> int:
     from eventad.commands import bench_async as ba
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle, clip_dir = argv[0], argv[1]
     stream_s = float(argv[2]) if len(argv) > 2 else 0.5

@@ -18,9 +18,9 @@ import time
 
 def main(argv: list[str]) -> int:
     from eventad.commands.bench_async import _random_maps
-    from eventad.runtime import threads
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.core import threads
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     net = load_bundle(argv[0]).graph_network()
     ev = read_clip(argv[1]).events

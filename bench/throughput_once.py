@@ -6,7 +6,7 @@ Uses only `eventad.commands.bench_async.throughput`, which every tree since the 
 has, so the same file runs under an older install too (e.g. ``git worktree add /tmp/old REV;
 python3 -m venv /tmp/oldvenv; /tmp/oldvenv/bin/pip install -e /tmp/old``) and the two can be
 alternated on the same bundle and clip. THREADS sets the graph kernels' count where the tree
-has `eventad.runtime.threads`, else numba's.
+has `eventad.runtime.core.threads`, else numba's.
 """
 
 from __future__ import annotations
@@ -19,16 +19,16 @@ def main(argv: list[str]) -> int:
     import numba
 
     from eventad.commands import bench_async as ba
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle, clip_dir, threads = argv[0], argv[1], int(argv[2])
     stream_s = float(argv[3]) if len(argv) > 3 else 0.5
     try:
-        from eventad.runtime.threads import graph_threads
+        from eventad.runtime.core.threads import graph_threads
 
         graph_threads(threads)
-    except ImportError:  # a tree before runtime/threads.py
+    except ImportError:  # a tree before runtime/core/threads.py
         numba.set_num_threads(threads)
     b = load_bundle(bundle)
     net = b.graph_network()

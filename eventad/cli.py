@@ -21,7 +21,7 @@ import traceback
 from collections.abc import Sequence
 
 from eventad import __version__
-from eventad.runtime.errors import EventADError
+from eventad.runtime.core.errors import EventADError
 
 # name -> module; order is the order shown by --help
 COMMANDS: dict[str, str] = {

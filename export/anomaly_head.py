@@ -42,8 +42,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.errors import InputError
 
 
 class MatmulGRU(nn.Module):

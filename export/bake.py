@@ -27,9 +27,9 @@ from eventad.export.graph_branch import (
     GraphDetHead,
     SplineConv,
 )
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.errors import EventADError
-from eventad.runtime.spline import bake_lut, lut_max_error, saturation_radius
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.errors import EventADError
+from eventad.runtime.graph.spline import bake_lut, lut_max_error, saturation_radius
 
 LUT_TOLERANCE = 1e-6
 STAGE_BUNDLE_NAMES = ("conv1", "layer2", "layer3", "layer4", "layer5")

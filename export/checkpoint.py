@@ -42,9 +42,9 @@ from typing import Any
 import torch
 
 from eventad.export.unpickle import RefusedGlobal, restricted_torch_load
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.config import ModelConfig, config_from_dict
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.config import ModelConfig, config_from_dict
+from eventad.runtime.core.errors import InputError
 
 OUR_FORMAT = "eventad-checkpoint"
 OUR_VERSION = 1

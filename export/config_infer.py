@@ -28,8 +28,8 @@ from typing import Any
 
 import torch
 
-from eventad.runtime.config import BUILTIN_CONFIGS, ModelConfig, config_from_dict, load_config
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import BUILTIN_CONFIGS, ModelConfig, config_from_dict, load_config
+from eventad.runtime.core.errors import InputError
 
 GEOMETRIES: dict[str, tuple[int, int]] = {"eventad": (213, 160), "dagr": (320, 215)}
 # Deployment settings with no counterpart in the published code: never inferred, never compared.

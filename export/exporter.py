@@ -28,10 +28,10 @@ from eventad.export.checkpoint import Checkpoint, load_into
 from eventad.export.model import EventADModel, TorchBackend, build_model, detection_map_sizes
 from eventad.export.onnx_export import ParityError, export_cnn, export_head, smooth_frame
 from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityReport, double_model
-from eventad.runtime.bundle import new_bundle, sha256_file
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.gnn import GraphNetwork
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.network import GraphNetwork
+from eventad.runtime.model.bundle import new_bundle, sha256_file
 
 __all__ = ["PARITY_ATOL", "PARITY_RTOL", "ParityError", "export_bundle", "synthetic_window"]
 HEAD_PARITY_SIZES = (1, 3, 30)  # objects per call: a single one, a few, max_objects
@@ -186,7 +186,7 @@ def export_bundle(
                 "frame": {
                     "input": "frame",
                     "layout": "NCHW",
-                    "color": cfg.image.channel_order.upper(),  # runtime/preprocess.py
+                    "color": cfg.image.channel_order.upper(),  # runtime/model/preprocess.py
                     "height": cfg.image.input_height,
                     "width": cfg.image.input_width,
                     "resize": f"cv2.INTER_{'CUBIC' if cfg.image.resize == 'cubic' else 'LINEAR'}",

@@ -2,8 +2,8 @@
 ``Layer`` blocks with skips, voxel pooling and the per-node detection head.
 
 Graph structure (edges, pooling clusters, positions) depends only on the events and comes from
-the runtime's numpy code (`eventad.runtime.gnn.build_structure`, DAGr's float32 voxel pooling in
-`eventad.runtime.pooling`): the graph is built once, in one place. Parameter names follow
+the runtime's numpy code (`eventad.runtime.graph.network.build_structure`, DAGr's float32 voxel pooling in
+`eventad.runtime.graph.voxel_pooling`): the graph is built once, in one place. Parameter names follow
 DAGr/PyG so checkpoints map by name:
 ``conv.weight`` [K*K, C_in, C_out], ``conv.lin.weight`` (root, [C_out, C_in]), ``norm``
 (BatchNorm1d), ``lin.weight`` and ``norm_skip`` in the skip block.
@@ -16,10 +16,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.detection import dense_cells, last_writer
-from eventad.runtime.gnn import StageGraph
-from eventad.runtime.spline import edge_attributes, layer_max_offsets, spline_basis
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.graph.detection_maps import dense_cells, last_writer
+from eventad.runtime.graph.network import StageGraph
+from eventad.runtime.graph.spline import edge_attributes, layer_max_offsets, spline_basis
 
 STAGE_NAMES = ("conv_block1", "layer2", "layer3", "layer4", "layer5")
 
@@ -124,7 +124,7 @@ def sample_nodes(
 
 
 def pool_features(x: torch.Tensor, g: StageGraph, reduce: str) -> torch.Tensor:
-    """Max or mean of member features per pooled node (structure: runtime/pooling.py).
+    """Max or mean of member features per pooled node (structure: runtime/graph/voxel_pooling.py).
 
     Mean = float32 scatter_add in input order / count, as DAGr's ``_avg_pool_x``.
     """
@@ -221,7 +221,7 @@ class GraphDetHead(nn.Module):
 
     (``*_pred`` = ``SplineConvToDense``: a spline conv with root and bias). The node outputs
     ``cat([reg, obj, cls])`` go into a dense ``[5 + K, *cfg.detection_maps[s - 1]]`` map
-    (`eventad.runtime.detection.dense_map`: cell of the scale's pool grid, last node wins, 0
+    (`eventad.runtime.graph.detection_maps.dense_map`: cell of the scale's pool grid, last node wins, 0
     where empty), to which the CNN head's map is added. Names mirror DAGr's ``head.*``.
     """
 

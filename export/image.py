@@ -1,6 +1,6 @@
 """Image branch of the reference model: ResNet, 1x1 dconvs, YOLOX-style CNN head (DAGr HookModule).
 
-Input: the preprocessed frame ``[B, 3, H, W]`` float32 of `eventad.runtime.preprocess` (resized to
+Input: the preprocessed frame ``[B, 3, H, W]`` float32 of `eventad.runtime.model.preprocess` (resized to
 ``(input_height, input_width)``, /255, ``(x - mean) / std``; the published setup: BGR, INTER_CUBIC,
 no mean/std). H and W need not be multiples of 32: map sizes follow the conv arithmetic
 (`resnet_map_sizes`; 160 x 213 gives 80x107, 40x54, 20x27, 10x14, 5x7).
@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from eventad.runtime.config import ModelConfig
+from eventad.runtime.core.config import ModelConfig
 
 MapSize = tuple[int, int]
 

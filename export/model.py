@@ -15,9 +15,9 @@ from torch import nn
 from eventad.export.anomaly_head import AnomalyHead
 from eventad.export.graph_branch import GraphBranch, GraphDetHead
 from eventad.export.image import ImageBranch
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.gnn import GraphOutput, GraphState, build_structure
-from eventad.runtime.graph import GraphParams
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.network import GraphOutput, GraphState, build_structure
 
 
 def detection_map_sizes(cfg: ModelConfig) -> list[tuple[int, int]]:
@@ -53,7 +53,7 @@ def build_model(cfg: ModelConfig, seed: int | None = None) -> EventADModel:
 
 
 class TorchBackend:
-    """The reference model behind the runtime's Backend protocol (eventad.runtime.pipeline)."""
+    """The reference model behind the runtime's Backend protocol (eventad.runtime.loops.batch)."""
 
     def __init__(self, model: EventADModel) -> None:
         self.model = model.eval()

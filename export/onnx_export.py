@@ -1,6 +1,6 @@
 """ONNX export of the image branch and the anomaly head, checked against PyTorch before writing.
 
-Every export goes to a temporary file next to the target (``eventad.runtime.atomic``), is
+Every export goes to a temporary file next to the target (``eventad.runtime.core.atomic``), is
 checked with ``onnx.checker``, run with onnxruntime (CPU) on non-trivial inputs and compared
 with the PyTorch module in eval mode; only if every output's largest absolute difference is
 ``<= atol + rtol max|ref|`` (default: the export gate's rule, export/parity.py, rtol = 1024 eps32,
@@ -53,10 +53,10 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.errors import EventADError, InputError
-from eventad.runtime.preprocess import preprocess_image
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.errors import EventADError, InputError
+from eventad.runtime.model.preprocess import preprocess_image
 
 OPSET = 18
 METHODS = ("auto", "dynamo", "legacy")
@@ -73,7 +73,7 @@ def smooth_frame(cfg: ModelConfig, seed: int = 0) -> Tensor:
 
     Low-resolution uniform noise (H/32 x W/32 cells) upsampled bilinearly, a horizontal
     gradient and 2% pixel noise, clipped to [0, 1] and quantised to a uint8 RGB frame, then the
-    runtime's own preprocessing (`eventad.runtime.preprocess.preprocess_image`: channel order,
+    runtime's own preprocessing (`eventad.runtime.model.preprocess.preprocess_image`: channel order,
     resize, /255, mean/std), so the export is checked on exactly what the runtime feeds it.
     """
     im = cfg.image

@@ -10,14 +10,14 @@ Both optimizers follow ReduceLROnPlateau on the validation object AUC (mode max)
 with the best validation AUC is kept (ties: the earlier epoch).
 
 Object features are the runtime's own quantities: per frame, the events of
-(t - window_us, t] go through `eventad.runtime.gnn.build_structure` and the graph branch; a
+(t - window_us, t] go through `eventad.runtime.graph.network.build_structure` and the graph branch; a
 box's feature is `object_feature_weights(stage-5 node positions, box) @ stage-5 features`.
 With the image and graph branches frozen (default) these are computed once per clip and frame
 (`extract_clip`), then the head is trained over the per-track sequences (`head_sequence`):
 B clips at a time, all tracks of a clip in slots, frames processed in order with truncated
 back-propagation through time every ``bptt_frames`` frames. A slot's GRU state is updated
 only in frames where its track is present, and attention is a softmax over the present
-objects of each clip's frame: the same recurrence as `eventad.runtime.pipeline.run_clip`.
+objects of each clip's frame: the same recurrence as `eventad.runtime.loops.batch.run_clip`.
 
 Deterministic by seed: init (`build_model(cfg, seed)`), clip order (numpy Generator) and
 dropout (torch generator) are seeded; torch runs single-process on CPU.
@@ -44,15 +44,15 @@ from torch.nn import functional as F
 from eventad.export.anomaly_head import AnomalyHead
 from eventad.export.checkpoint import save_checkpoint
 from eventad.export.model import EventADModel, build_model
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.config import ModelConfig, config_from_dict
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import clip_labels, clip_name, read_clip_path, split_paths
-from eventad.runtime.gnn import build_structure
-from eventad.runtime.graph import GraphParams
-from eventad.runtime.metrics import average_precision, roc_auc
-from eventad.runtime.objects import node_xy, normalised_boxes, object_feature_weights
-from eventad.runtime.preprocess import preprocess_image
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.config import ModelConfig, config_from_dict
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import clip_labels, clip_name, read_clip_path, split_paths
+from eventad.runtime.eval.metrics import average_precision, roc_auc
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.network import build_structure
+from eventad.runtime.model.object_features import node_xy, normalised_boxes, object_feature_weights
+from eventad.runtime.model.preprocess import preprocess_image
 
 NEG_MASK = -1e9  # attention logit of an absent slot: exp() underflows to exactly 0
 
@@ -532,7 +532,7 @@ def train_samples(
     With no validation samples (or no positive/negative pair in them) the validation AUC is
     None and the last epoch is kept.
     """
-    from eventad.runtime.progress import Progress
+    from eventad.runtime.core.progress import Progress
 
     if not train:
         raise InputError("train", "no training clips")
@@ -654,7 +654,7 @@ def prepare(
     branches, not kept in memory. ``workers`` > 1 computes missing features of path items in
     that many processes (one torch thread each). Names default to the clip folder name.
     """
-    from eventad.runtime.progress import Progress
+    from eventad.runtime.core.progress import Progress
 
     cfg = model.cfg
     extractor = FeatureExtractor(model)

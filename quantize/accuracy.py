@@ -6,7 +6,7 @@ the fp32 inputs, so its own error is measured):
 over all elements of all probe samples of that output. A component's ``cosine`` is the smallest
 over its outputs.
 
-End to end: `eventad.runtime.evaluate.evaluate_bundle` on the held-out split for both bundles
+End to end: `eventad.runtime.eval.evaluate.evaluate_bundle` on the held-out split for both bundles
 (scores exactly as produced): ``auc_drop = auc_fp32 - auc_int8`` (same for ap, auc_frame),
 ``mtta_delta_s = mtta_int8 - mtta_fp32``, and the per-object score differences, matched by
 (clip, track, frame time).
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import EventADError
-from eventad.runtime.evaluate import scored_rows
+from eventad.runtime.core.errors import EventADError
+from eventad.runtime.eval.evaluate import scored_rows
 
 
 class AccuracyError(EventADError):

@@ -1,7 +1,7 @@
 """How well a held-out split resolves an AUC drop: a paired bootstrap over clips.
 
 The object AUC of a split pools every object of every frame of its clips
-(`eventad.runtime.metrics.object_auc`). Objects of one clip are strongly correlated (the same
+(`eventad.runtime.eval.metrics.object_auc`). Objects of one clip are strongly correlated (the same
 tracks, frame after frame), so the unit of resampling is the clip: one resample draws
 ``n_clips`` clips with replacement (``counts[b, j]`` = times clip j was drawn), pools their
 objects (a clip drawn twice enters twice) and computes

@@ -32,8 +32,8 @@ from eventad.quantize.graph_int8 import graph_layer_names, quantize_graph
 from eventad.quantize.head_int8 import HEAD_OP_TYPES, head_spec
 from eventad.quantize.onnx_int8 import QdqSpec, preprocess, quantize_qdq, weighted_layers
 from eventad.quantize.options import QuantOptions
-from eventad.runtime.bundle import MANIFEST, Bundle, load_bundle, new_bundle
-from eventad.runtime.gnn import GraphNetwork
+from eventad.runtime.graph.network import GraphNetwork
+from eventad.runtime.model.bundle import MANIFEST, Bundle, load_bundle, new_bundle
 
 COMPONENTS = ("cnn", "head", "graph")
 FILES = {"cnn": "cnn.onnx", "head": "head.onnx", "graph": "graph.npz"}
@@ -52,8 +52,8 @@ def cnn_spec(opts: QuantOptions) -> QdqSpec:
 
 def session(path: str | Path, threads: int | None = None) -> ort.InferenceSession:
     """A CPU onnxruntime session (``threads``: intra-op threads, None: onnxruntime's default),
-    made as the runtime makes it (runtime/sessions.py: int8 QDQ gets the uint8 CPU rewrite)."""
-    from eventad.runtime.sessions import create_session
+    made as the runtime makes it (runtime/onnx/sessions.py: int8 QDQ gets the uint8 CPU rewrite)."""
+    from eventad.runtime.onnx.sessions import create_session
 
     return create_session(path, threads=threads, providers="cpu")
 

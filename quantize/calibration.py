@@ -3,9 +3,9 @@
 ``--calib DATA`` is a simulated clip folder (``clip.json``) or a dataset folder
 (``dataset.json``, docs/data.md). Calibration uses a dataset's ``train`` split (``val`` when
 there is no train split), never the held-out evaluation split. Frames are read by
-`eventad.runtime.clip.read_clip`, preprocessed by `eventad.runtime.preprocess` and run through
-`eventad.runtime.pipeline.run_clip` with the fp32 bundle, so every model sees exactly the inputs
-the runtime gives it:
+`eventad.runtime.io.clip_folders.read_clip`, preprocessed by
+`eventad.runtime.model.preprocess` and run through `eventad.runtime.loops.batch.run_clip` with
+the fp32 bundle, so every model sees exactly the inputs the runtime gives it:
 - cnn.onnx: the preprocessed frames ``[1, 3, H, W]``;
 - head.onnx: the object features, boxes and recurrent states of every frame with objects (the
   states come from running the frames in order);
@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from eventad.runtime.bundle import Bundle
-from eventad.runtime.errors import InputError
-from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import Bundle
 
 CALIB_SPLITS = ("train", "val")
 
@@ -51,7 +51,7 @@ class DataSource:
 
 def open_data(path: str | Path) -> DataSource:
     """Resolve ``--calib DATA`` (a clip folder or a dataset folder)."""
-    from eventad.runtime.clip import read_dataset
+    from eventad.runtime.io.clip_folders import read_dataset
 
     path = Path(path)
     if not path.exists():
@@ -79,7 +79,7 @@ def open_data(path: str | Path) -> DataSource:
 
 def read_clips(paths: Sequence[Path], width: int, height: int) -> list:
     """Read clip folders; a clip whose sensor differs from ``width x height`` is an error."""
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     clips = []
     for p in paths:

@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from eventad import __version__
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.errors import InputError
 
 
 def cache_key(manifest: Path, dataset: Path, split: str, clips: Sequence[Path]) -> str:

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.gnn import GraphNetwork, SplineWeights, spline_conv
-from eventad.runtime.int8 import PARTS, ActQuant, quantize_weight
+from eventad.runtime.graph.int8_layers import PARTS, ActQuant, quantize_weight
+from eventad.runtime.graph.network import GraphNetwork, SplineWeights, spline_conv
 
 HIST_BINS = 2048
 ENTROPY_LEVELS = 128

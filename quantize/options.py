@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 METHODS = ("minmax", "entropy", "percentile")
 DECIDE = ("auto", "end-to-end", "per-output")

@@ -7,7 +7,7 @@
    (`eventad.quantize.calibration`). Record probe inputs the same way on the held-out split.
 3. Quantize every layer (cnn.onnx, head.onnx in QDQ; graph.npz int8) into a candidate bundle.
 4. Compare per output on the probe inputs and end to end on the held-out split
-   (`eventad.runtime.evaluate.evaluate_bundle`, fp32 and int8 alike).
+   (`eventad.runtime.eval.evaluate.evaluate_bundle`, fp32 and int8 alike).
 5. If the AUC drop exceeds ``max_auc_drop``: rank the layers by sensitivity and return them to
    float one at a time until it holds (`eventad.quantize.accuracy.fallback_search`); if it never
    holds, AccuracyError (exit 2) and no output.
@@ -43,10 +43,10 @@ from eventad.quantize.head_int8 import gate_report
 from eventad.quantize.options import QuantOptions
 from eventad.quantize.report import _default, cpu_features, write_report
 from eventad.quantize.trt_check import all_profiles, check_onnx, trtexec_commands
-from eventad.runtime.bundle import MANIFEST, Bundle, load_bundle, new_bundle
-from eventad.runtime.engine import EngineOptions, open_engine
-from eventad.runtime.errors import InputError
-from eventad.runtime.progress import Progress
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.progress import Progress
+from eventad.runtime.eval.worker_pool import EngineOptions, open_engine
+from eventad.runtime.model.bundle import MANIFEST, Bundle, load_bundle, new_bundle
 
 
 def check_fp32(bundle: Bundle) -> None:
@@ -100,7 +100,7 @@ def _evaluate(
     """`evaluate_bundle` on ``split`` on ``engine`` (the open engine of the `quantize_bundle`
     call; None = serial). Every clip must be scored: candidates are compared
     on the same clips, so a failed clip is an InputError naming it (not a partial metric)."""
-    from eventad.runtime.evaluate import evaluate_bundle
+    from eventad.runtime.eval.evaluate import evaluate_bundle
 
     try:
         ev = evaluate_bundle(bundle_dir, data.path, split, progress=progress, engine=engine)
@@ -212,7 +212,7 @@ def quantize_bundle(
     ``log``: log lines (default ``progress.write``). The report's ``elapsed_s`` holds the
     wall seconds of every stage. ``eval_cache``: a folder caching the fp32 evaluation across
     runs (`eventad.quantize.eval_cache`). ``engine``: where every end-to-end evaluation runs
-    (`eventad.runtime.engine`; default serial): one pool for the whole run, reused by every
+    (`eventad.runtime.eval.worker_pool`; default serial): one pool for the whole run, reused by every
     fallback check. Calibration recording stays in this process (docs/scale.md).
     """
     with open_engine(engine) as eng:
@@ -609,7 +609,7 @@ def _report(
             "no held-out split: end-to-end metrics not measured and --max-auc-drop "
             "not checked; per-output numbers are in-sample"
         )
-    from eventad.runtime.sessions import cpu_rewrite_enabled
+    from eventad.runtime.onnx.sessions import cpu_rewrite_enabled
 
     cpu = cpu_features()
     if opts.symmetric and not cpu_rewrite_enabled():

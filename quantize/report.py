@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.host import integer_form
+from eventad.runtime.core.host import integer_form
 
 REPORT_JSON = "quant_report.json"
 REPORT_MD = "quant_report.md"
@@ -44,7 +44,7 @@ def cpu_features() -> dict[str, Any]:
     out: dict[str, Any] = {"model": model.group(1).strip() if model else None, "source": source}
     out.update({f: f in flags for f in CPU_FLAGS})
     out["vnni"] = bool(out["avx512_vnni"] or out["avx_vnni"])
-    # onnxruntime's integer form on this host (runtime/host.py: u8u8 where u8s8 saturates)
+    # onnxruntime's integer form on this host (runtime/core/host.py: u8u8 where u8s8 saturates)
     out["integer_form"] = integer_form()
     return out
 

@@ -186,7 +186,7 @@ def trtexec_commands(
 
 
 def all_profiles() -> list[Any]:
-    """Every shipped chip profile (eventad.runtime.profiles)."""
-    from eventad.runtime.profiles import list_profiles, load_profile
+    """Every shipped chip profile (eventad.runtime.capacity.chip_profiles)."""
+    from eventad.runtime.capacity.chip_profiles import list_profiles, load_profile
 
     return [load_profile(n) for n in list_profiles()]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 CLASSES = ("vehicle", "pedestrian")
 VEHICLE, PEDESTRIAN = 0, 1

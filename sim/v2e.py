@@ -25,7 +25,7 @@ Per pixel, for each new frame (8-bit code values ``x`` in [0, 255], time ``t`` i
 6. refractory period: an event (signal or noise) within ``refractory_us`` of the pixel's last
    emitted event is dropped (the reference still moves: the change was seen, the event lost).
 
-Output events use ``eventad.runtime.events.EVENT_DTYPE`` (p = -1 / +1), sorted by t (ties in
+Output events use ``eventad.runtime.core.events.EVENT_DTYPE`` (p = -1 / +1), sorted by t (ties in
 pixel raster order). Everything is vectorised over pixels and deterministic for a given seed
 and sequence of frames.
 """
@@ -39,8 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
 
 LIN_LOG_KNEE = 20.0  # 8-bit code value below which the conversion is linear
 MIN_THRESHOLD = 0.01  # per-pixel thresholds are clamped to at least this (log units)

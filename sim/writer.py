@@ -22,17 +22,17 @@ import cv2
 import numpy as np
 
 from eventad import __version__
-from eventad.runtime.atomic import atomic_dir
-from eventad.runtime.clip import (
+from eventad.runtime.core.atomic import atomic_dir
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.io.clip_folders import (
     CLIP_FORMAT,
     DATASET_FORMAT,
     FORMAT_VERSION,
     SPLITS,
     TRACKS_DTYPE,
 )
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.readers.npz import write_npz
+from eventad.runtime.io.readers.npz import write_npz
 from eventad.sim.scenarios import (
     CLASSES,
     CONDITIONS,

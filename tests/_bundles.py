@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.bundle import new_bundle
-from eventad.runtime.config import load_config
+from eventad.runtime.core.config import load_config
+from eventad.runtime.model.bundle import new_bundle
 
 PAYLOAD_BYTES = {"cnn.onnx": 3000, "head.onnx": 2000, "graph.npz": 1000}
 PARITY = {"cnn": 4.2e-6, "head": 8.3e-7, "graph": 3.6e-7, "lut": 1.9e-9}

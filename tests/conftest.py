@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.core.events import EVENT_DTYPE
 
 
 def random_events(
@@ -41,7 +41,7 @@ def rng() -> np.random.Generator:
 def tiny_bundle(tmp_path_factory):
     """A tiny-config bundle exported from seeded random init (shared by the session)."""
     from eventad.export.exporter import export_bundle
-    from eventad.runtime.config import load_config
+    from eventad.runtime.core.config import load_config
 
     out = tmp_path_factory.mktemp("bundles") / "tiny"
     export_bundle(load_config("tiny"), out, seed=0)
@@ -50,7 +50,7 @@ def tiny_bundle(tmp_path_factory):
 
 def synthetic_clip(width: int = 320, height: int = 240, n_frames: int = 6, seed: int = 0):
     """An in-memory clip: textured moving rectangles as frames, clustered events, three tracks."""
-    from eventad.runtime.sources import ArrayClip
+    from eventad.runtime.io.run_inputs import ArrayClip
 
     rng = np.random.default_rng(seed)
     times = (np.arange(1, n_frames + 1) * 50_000).astype(np.int64)

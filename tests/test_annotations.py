@@ -15,7 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from eventad.runtime.annotations import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.annotations import (
     BOX_DTYPE,
     ClipAnnotation,
     annotation_from_clip_dir,
@@ -26,7 +27,6 @@ from eventad.runtime.annotations import (
     make_boxes,
     read_dsec_tracks,
 )
-from eventad.runtime.errors import InputError
 from tests.tolerance import EPS32
 
 TRACKS_DTYPE = np.dtype(

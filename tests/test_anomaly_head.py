@@ -18,8 +18,8 @@ import pytest
 import torch
 
 from eventad.export.anomaly_head import AnomalyHead, MatmulGRU
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
 
 EPS32 = float(np.finfo(np.float32).eps)
 

@@ -8,13 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from eventad.runtime.async_work import (
-    AsyncLayerCounts,
-    AsyncWorkMeasurement,
-    ConvCounts,
-    measure_async_work,
-)
-from eventad.runtime.budget import (
+from eventad.runtime.capacity.async_calibration import solve_overhead
+from eventad.runtime.capacity.budget import (
     BudgetOptions,
     StreamLoad,
     estimate_work,
@@ -23,9 +18,14 @@ from eventad.runtime.budget import (
     max_event_rate,
     model_spec_from_manifest,
 )
-from eventad.runtime.calibrate_async import solve_overhead
-from eventad.runtime.errors import InputError
-from eventad.runtime.profiles import load_profile
+from eventad.runtime.capacity.chip_profiles import load_profile
+from eventad.runtime.capacity.layer_macs import (
+    AsyncLayerCounts,
+    AsyncWorkMeasurement,
+    ConvCounts,
+    measure_async_work,
+)
+from eventad.runtime.core.errors import InputError
 from tests.test_budget import CHIP, tiny_manifest
 
 
@@ -49,8 +49,8 @@ def sim_clip(tmp_path_factory):
 def _clip_parts(tiny_bundle, sim_clip, n_frames=4):
     import dataclasses
 
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(tiny_bundle)
     clip = read_clip(sim_clip)
@@ -66,9 +66,9 @@ def _clip_parts(tiny_bundle, sim_clip, n_frames=4):
 
 
 def test_counters_equal_the_asynchronous_run(tiny_bundle, sim_clip):
-    from eventad.runtime.pipeline import OnnxBackend
-    from eventad.runtime.preprocess import preprocess_image
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+    from eventad.runtime.loops.batch import OnnxBackend
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async
+    from eventad.runtime.model.preprocess import preprocess_image
 
     bundle, sub = _clip_parts(tiny_bundle, sim_clip)
     backend = OnnxBackend(bundle)
@@ -253,9 +253,9 @@ def test_solve_overhead_two_points():
 
 
 def test_measure_async_on_a_clip(tiny_bundle, sim_clip):
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.calibrate_async import measure_async
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.capacity.async_calibration import measure_async
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     clip = read_clip(sim_clip)
     graph, over = measure_async(
@@ -295,7 +295,7 @@ def test_cli_profile_measure_async_on_a_clip(tiny_bundle, sim_clip, capsys):
     assert w["async_counters"]["events"] > 0
     assert w["graph_macs_per_event"] == pytest.approx(w["async_counters"]["macs_per_event"])
     assert w["objects_source"].startswith("measured")
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     assert w["fps"] == read_clip(sim_clip).fps and "clip" in w["fps_source"]
     (row,) = r["chips"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 
 from eventad.commands import bench_async as ba
-from eventad.runtime.bundle import load_bundle
+from eventad.runtime.model.bundle import load_bundle
 
 
 @pytest.fixture(scope="module")

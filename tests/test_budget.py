@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.budget import (
+from eventad.runtime.capacity.budget import (
     DEFAULT_CPU_PARALLEL_FRACTION,
     BudgetOptions,
     StreamLoad,
@@ -25,12 +25,12 @@ from eventad.runtime.budget import (
     select_compute,
     verdict,
 )
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import make_events
-from eventad.runtime.profiles import load_profile
-from eventad.runtime.readers.npz import write_npz
-from eventad.runtime.stream_stats import RateAccumulator, event_rate_stats
+from eventad.runtime.capacity.chip_profiles import load_profile
+from eventad.runtime.capacity.stream_rates import RateAccumulator, event_rate_stats
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import make_events
+from eventad.runtime.io.readers.npz import write_npz
 
 # --------------------------------------------------------------------------- rate statistics
 
@@ -225,7 +225,7 @@ def test_measure_event_graph_by_hand():
     m = tiny_manifest()
     # the manifest's own pools are used: with its 4x3 first grid both pixels share an (x, y)
     # voxel, but the window's newest event (t/T = 1.0) has a t voxel of its own (DAGr,
-    # runtime/pooling.py) at every pool: 2 nodes
+    # runtime/graph/voxel_pooling.py) at every pool: 2 nodes
     assert measure_event_graph(ev, m).nodes_per_event == (1.0, 0.5, 0.5, 0.5, 0.5)
     for lay, grid in zip(
         m["graph"]["layers"], [[56, 40], [28, 20], [14, 10], [7, 5]], strict=False
@@ -471,7 +471,7 @@ def test_bad_options():
 
 @pytest.fixture
 def bundle(tmp_path):
-    from eventad.runtime.bundle import new_bundle
+    from eventad.runtime.model.bundle import new_bundle
 
     folder = tmp_path / "bundle"
     m = tiny_manifest()

@@ -10,8 +10,8 @@ import onnx
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.errors import ChecksumError, InputError
+from eventad.runtime.core.errors import ChecksumError, InputError
+from eventad.runtime.model.bundle import load_bundle
 from tests.tolerance import EPS32
 
 
@@ -97,7 +97,7 @@ def test_manifest_errors(tiny_bundle, tmp_path):
 
 def test_failed_export_leaves_nothing(tmp_path, monkeypatch):
     from eventad.export import exporter
-    from eventad.runtime.config import load_config
+    from eventad.runtime.core.config import load_config
 
     def broken(*a, **k):
         raise RuntimeError("baking failed")
@@ -173,7 +173,7 @@ def test_manifest_structure_errors_name_the_field(tmp_path, edit, field):
 
 
 def test_unlisted_files_beside_the_manifest_are_allowed(tmp_path):
-    from eventad.runtime.bundle import is_bundle
+    from eventad.runtime.model.bundle import is_bundle
     from tests._bundles import write_bundle
 
     b = write_bundle(tmp_path / "b")

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.budget import select_compute
-from eventad.runtime.calibrate import (
+from eventad.runtime.capacity.budget import select_compute
+from eventad.runtime.capacity.chip_profiles import load_profile, profile_from_dict
+from eventad.runtime.capacity.host_calibration import (
     CalibrateOptions,
     Measurement,
     calibrate,
@@ -23,8 +24,7 @@ from eventad.runtime.calibrate import (
     profile_toml,
     write_host_profile,
 )
-from eventad.runtime.errors import InputError
-from eventad.runtime.profiles import load_profile, profile_from_dict
+from eventad.runtime.core.errors import InputError
 
 
 def test_cli_quick_calibrate_writes_a_valid_host_profile(tmp_path, capsys):
@@ -41,7 +41,8 @@ def test_cli_quick_calibrate_writes_a_valid_host_profile(tmp_path, capsys):
     assert prof.memory.bandwidth.value == pytest.approx(rates["bandwidth"] / 1e9, rel=1e-5)
     gather = prof.assumption("gather_efficiency")
     assert gather is not None and not gather.assumption
-    # capped at 1 (runtime/calibrate.py): the parallel LUT kernel can beat a quick dense sample
+    # capped at 1 (runtime/capacity/host_calibration.py): the parallel LUT kernel can beat a
+    # quick dense sample
     assert gather.value == pytest.approx(min(rates["lut"] / rates["dense"], 1.0), rel=1e-4)
     assert any(cpu_model() in n for n in prof.notes)
     assert any(datetime.now(UTC).strftime("%Y-%m-%d") in n for n in prof.notes)
@@ -74,7 +75,7 @@ def test_profile_figures_follow_the_measurements(tmp_path):
 
 
 def test_short_kernels_are_sampled_for_min_time():
-    from eventad.runtime.calibrate import _best
+    from eventad.runtime.capacity.host_calibration import _best
 
     calls = []
     assert _best(lambda: calls.append(1), repeats=3) > 0
@@ -100,14 +101,14 @@ def test_bad_out_path_is_an_input_error(tmp_path, name):
 
 
 def test_bundle_calibration_counts_the_budget_work_of_the_window(tiny_bundle, rng):
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         estimate_work,
         measure_graph,
         model_spec_from_manifest,
     )
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.calibrate import graph_runner
+    from eventad.runtime.capacity.host_calibration import graph_runner
+    from eventad.runtime.model.bundle import load_bundle
     from tests.conftest import random_events
 
     bundle = load_bundle(tiny_bundle)
@@ -177,8 +178,9 @@ def test_lut_graph_spreads_rows_within_the_radius():
 
 def _count_integer_products(monkeypatch) -> list[tuple]:
     """Record every integer product the runtime makes: the A-operand shape of onnxruntime's
-    (IntegerMatmul), ("conv_rows", N) / ("integer_product", N) for runtime/int8_kernels.py's."""
-    from eventad.runtime import int8, int8_kernels
+    (IntegerMatmul), ("conv_rows", N) / ("integer_product", N) for runtime/graph/int8_kernels.py's."""
+    from eventad.runtime.graph import int8_kernels
+    from eventad.runtime.graph import int8_layers as int8
 
     calls: list[tuple] = []
     orig = int8.IntegerMatmul.__call__
@@ -207,7 +209,7 @@ def test_synthetic_int8_lut_runs_the_int8_kernel(monkeypatch):
     assert m.work == 2 * 2000 * (8 + 1) * 32 * 32  # same count as the fp32 kernel
     assert m.work == measure_lut(nodes=2000, degree=8, repeats=1).work
     # 2 calls (warm-up + 1 timed), each: the root product and the edge messages of all 2000
-    # nodes in one pass of the int8 LUT kernel (runtime/int8_kernels.py), no onnxruntime product
+    # nodes in one pass of the int8 LUT kernel (runtime/graph/int8_kernels.py), no onnxruntime product
     assert calls == [("conv_rows", 2000)] * 2
     assert "quantised (int8 per channel)" in m.detail
 
@@ -313,7 +315,7 @@ def test_extra_measurements_are_appended():
 
 
 def test_fp32_bundle_as_int8_bundle_is_an_input_error(tiny_bundle):
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     with pytest.raises(InputError, match=r"manifest\.json: precision: not an int8 bundle"):
         calibrate(CalibrateOptions.quick(), int8_bundle=load_bundle(tiny_bundle))
@@ -368,16 +370,16 @@ def tiny_int8(tiny_bundle, tmp_path_factory):
 
 
 def test_quick_calibration_times_the_int8_bundle(tiny_bundle, tiny_int8, monkeypatch):
-    from eventad.runtime import int8
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         estimate_work,
         measure_graph,
         model_spec_from_manifest,
     )
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.calibrate import clip_window, graph_runner
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.capacity.host_calibration import clip_window, graph_runner
+    from eventad.runtime.graph import int8_layers as int8
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     b32, b8 = load_bundle(tiny_bundle), load_bundle(tiny_int8[0])
     assert set(b8.precision.values()) == {"int8"}

@@ -17,8 +17,8 @@ import torch
 from eventad.export.checkpoint import load_into, save_checkpoint
 from eventad.export.model import build_model
 from eventad.export.unpickle import RefusedGlobal, is_opaque, restricted_loads
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
 
 
 def dagr_name(ours: str) -> str | None:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.errors import InputError, MissingExtraError
+from eventad.runtime.core.errors import InputError, MissingExtraError
 from tests._bundles import write_bundle
 
 ERROR_KEYS = {"message", "source", "field", "exit_code"}

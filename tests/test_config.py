@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
 
 TINY_TEXT = (
     __import__("importlib.resources")

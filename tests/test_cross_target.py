@@ -1,7 +1,8 @@
 """Every kernel written as LLVM IR also compiles for an Orin's CPU (aarch64, NEON + dotprod).
 
 The product runs on 12 Cortex-A78AE cores; this machine is x86-64. The kernels whose rows are
-LLVM IR of our own (runtime/kernels.py register tiles, runtime/int8_kernels.py int16 pairs) must
+LLVM IR of our own (runtime/graph/message_kernels.py register tiles,
+runtime/graph/int8_kernels.py int16 pairs) must
 not depend on x86: each is compiled here afresh (no cache), the IR modules numba generates for
 it are captured before LLVM optimises them for the host, retargeted to
 ``aarch64-unknown-linux-gnu`` (triple and data layout; host cpu/feature attributes dropped),
@@ -23,7 +24,9 @@ import numpy as np
 import pytest
 from numba.core import codegen
 
-from eventad.runtime import int8, int8_kernels, kernels
+from eventad.runtime.graph import int8_kernels
+from eventad.runtime.graph import int8_layers as int8
+from eventad.runtime.graph import message_kernels as kernels
 
 TRIPLE = "aarch64-unknown-linux-gnu"
 CPU, FEATURES = "cortex-a78ae", "+neon,+dotprod"

@@ -1,5 +1,5 @@
 """DoTA- and ROL-layout dataset folders read in place by `eventad eval --data`
-(eventad.runtime.datasets). The fixtures are written here from our simulator: each video is a
+(eventad.runtime.io.dataset_layouts). The fixtures are written here from our simulator: each video is a
 simulated clip whose frames, events and boxes are stored the way the dataset stores them
 (boxes at the dataset's annotation size, 1280x720 for DoTA and 1080x720 for ROL), so what the
 reader gives back can be checked against the simulated clip itself.
@@ -25,10 +25,10 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.datasets import detect_layout, split_items
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import evaluate_bundle, scored_rows
-from eventad.runtime.readers.npz import write_npz
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import evaluate_bundle, scored_rows
+from eventad.runtime.io.dataset_layouts import detect_layout, split_items
+from eventad.runtime.io.readers.npz import write_npz
 
 EVENT_KEEP = 0.02
 PLAN = [("rush-out", 0), ("normal", 1), ("cut-in", 2)]

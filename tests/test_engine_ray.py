@@ -1,4 +1,4 @@
-"""The evaluation engines (eventad.runtime.engine): serial and Ray give the same rows and
+"""The evaluation engines (eventad.runtime.eval.worker_pool): serial and Ray give the same rows and
 metrics; failing clips are reported by name; a killed Ray worker loses and doubles nothing.
 
 Ray tests share one local runtime (``ray.init(num_cpus=2)``) and skip, saying why, when Ray
@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.clip import read_clip
-from eventad.runtime.engine import EngineOptions, FolderBytes, SerialEngine, error_text
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import evaluate_bundle, scored_rows
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import evaluate_bundle, scored_rows
+from eventad.runtime.eval.worker_pool import EngineOptions, FolderBytes, SerialEngine, error_text
+from eventad.runtime.io.clip_folders import read_clip
 
 SCORE_KEYS = ("auc", "ap", "auc_frame", "mtta_s")  # the metrics that do not depend on timing
 EXACT = 1e-12
@@ -304,8 +304,8 @@ def test_core_imports_do_not_import_ray():
     import subprocess
 
     code = (
-        "import sys, eventad.runtime.engine, eventad.runtime.evaluate, "
-        "eventad.runtime.datasets, eventad.commands.eval, eventad.quantize.quantizer; "
+        "import sys, eventad.runtime.eval.worker_pool, eventad.runtime.eval.evaluate, "
+        "eventad.runtime.io.dataset_layouts, eventad.commands.eval, eventad.quantize.quantizer; "
         "assert 'ray' not in sys.modules, 'ray imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,4 +1,4 @@
-"""Tests of eventad.runtime.evaluate: the runtime loop over clips -> the paper's table.
+"""Tests of eventad.runtime.eval.evaluate: the runtime loop over clips -> the paper's table.
 
 The reference for every number is computed independently here: scores straight from
 `run_clip` on the same bundle, scikit-learn for AUC / AP, frames and wall time summed by hand.
@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import (
     EvaluateOptions,
     clip_scores,
     evaluate_bundle,
@@ -23,15 +22,16 @@ from eventad.runtime.evaluate import (
     summary_of,
     write_run,
 )
-from eventad.runtime.metrics import EvalOptions
-from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.eval.metrics import EvalOptions
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import synthetic_clip
 
 RISKY = 2
 
 
 class LabelledClip:
-    """A conftest synthetic clip with the `eventad.runtime.clip.Clip` extras: fps, ground
+    """A conftest synthetic clip with the `eventad.runtime.io.clip_folders.Clip` extras: fps, ground
     truth and object labels (docs/data.md rule). With ``rush``, the risky track's box grows
     and moves fast inside the anomaly window (a learnable box signal)."""
 
@@ -314,8 +314,8 @@ def test_logit_scoring_metrics_equal_decisions_on_raw_logits(tiny_bundle, clips)
 def test_logit_thresholds_map_exactly_through_sigmoid(clips):
     """Rows with raw logits straddling 0.5: every `>= 0.5` decision in metric space is the raw
     logit's, and ranks are kept (fabricated rows, so the logits cover both sides)."""
-    from eventad.runtime.evaluate import clip_series, metric_options, metric_score
-    from eventad.runtime.pipeline import ClipResult
+    from eventad.runtime.eval.evaluate import clip_series, metric_options, metric_score
+    from eventad.runtime.loops.batch import ClipResult
 
     clip = clips[0]
     rng = np.random.default_rng(0)

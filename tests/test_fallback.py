@@ -11,7 +11,7 @@ import pytest
 
 from eventad.quantize import accuracy, bootstrap, quantizer
 from eventad.quantize.options import QuantOptions
-from eventad.runtime.metrics import roc_auc
+from eventad.runtime.eval.metrics import roc_auc
 
 # ---- bisection --------------------------------------------------------------------------------
 
@@ -171,7 +171,7 @@ def _fake_evaluate(auc_fp32: float, cost: float, gain: float, n_clips: int, spre
     """evaluate_bundle stand-in: AUC = fp32 - cost + gain x (float layers), with ``n_clips``
     clips whose int8 positives move by ``spread`` x (clip index - middle): from clips int8
     ranks perfectly to clips it ranks backwards, so the interval is wide (0 when spread 0)."""
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     calls: list = []
 

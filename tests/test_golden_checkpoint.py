@@ -21,7 +21,7 @@ from eventad.export.checkpoint import ignore_reason, load_into, map_key, open_ch
 from eventad.export.config_infer import architecture, compare, infer_config
 from eventad.export.model import build_model
 from eventad.export.unpickle import is_opaque
-from eventad.runtime.config import load_config
+from eventad.runtime.core.config import load_config
 from tests.golden import GOLDEN, dagr_state_dict, golden_state_dict, layout
 from tests.golden_ckpt import (
     LR_MODULE,

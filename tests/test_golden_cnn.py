@@ -19,8 +19,8 @@ import pytest
 import torch
 
 from eventad.export.image import ImageBranch
-from eventad.runtime.config import load_config
-from eventad.runtime.preprocess import preprocess_image
+from eventad.runtime.core.config import load_config
+from eventad.runtime.model.preprocess import preprocess_image
 from tests.golden import GOLDEN, golden_state_dict, load_npz
 
 pytestmark = pytest.mark.skipif(GOLDEN is None, reason="shared/golden fixtures not present")

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.graph import GraphParams, build_event_graph
-from eventad.runtime.incremental_graph import IncrementalEventGraph
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import GraphParams, build_event_graph
+from eventad.runtime.incremental.event_graph import IncrementalEventGraph
 from tests.golden import GOLDEN, layout, load_npz
 
 pytestmark = pytest.mark.skipif(GOLDEN is None, reason="shared/golden fixtures not present")

@@ -22,9 +22,9 @@ import pytest
 import torch
 
 from eventad.export.anomaly_head import AnomalyHead
-from eventad.runtime.config import load_config
-from eventad.runtime.head_state import PUBLISHED_TEST_BATCH, TrackStates, score_frames
-from eventad.runtime.objects import FrameObjects, scored_objects
+from eventad.runtime.core.config import load_config
+from eventad.runtime.model.object_features import FrameObjects, scored_objects
+from eventad.runtime.model.track_states import PUBLISHED_TEST_BATCH, TrackStates, score_frames
 from tests.golden import GOLDEN, golden_state_dict, load_npz
 
 pytestmark = pytest.mark.skipif(GOLDEN is None, reason="shared/golden fixtures not present")

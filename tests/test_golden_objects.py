@@ -15,8 +15,8 @@ import json
 import numpy as np
 import pytest
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.objects import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.model.object_features import (
     node_xy,
     object_feature_weights,
     scored_objects,

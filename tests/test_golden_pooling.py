@@ -17,11 +17,16 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.gnn import build_structure
-from eventad.runtime.graph import GraphParams
-from eventad.runtime.pooling import event_positions, grid_pool, reduce_features, voxel_counts
-from eventad.runtime.sampling import normalised_positions, sample_nodes
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.network import build_structure
+from eventad.runtime.graph.sampling import normalised_positions, sample_nodes
+from eventad.runtime.graph.voxel_pooling import (
+    event_positions,
+    grid_pool,
+    reduce_features,
+    voxel_counts,
+)
 from tests.golden import GOLDEN, load_npz
 
 pytestmark = pytest.mark.skipif(GOLDEN is None, reason="shared/golden fixtures not available")

@@ -3,7 +3,7 @@
 Checkpoints in both published layouts (written from layout.json by the fixture README's weight
 generator, tests/golden_ckpt.py) export without ``--config``; the EventAD file's bundle then
 passes every stage of seed0: structure exactly, floats within 10x the reference's own recorded
-float32-vs-float64 gap (runtime/verify.py). A perturbed reference fails (exit 1) on the stage
+float32-vs-float64 gap (runtime/verify/compare.py). A perturbed reference fails (exit 1) on the stage
 it touches; a malformed one is bad input (exit 2).
 """
 

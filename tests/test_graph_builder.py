@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.graph import GraphParams, build_event_graph, spiral_offsets
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph.event_graph import GraphParams, build_event_graph, spiral_offsets
 
 
 def spiral_walk(r: int) -> list[tuple[int, int]]:

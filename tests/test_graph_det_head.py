@@ -16,11 +16,11 @@ import torch
 
 from eventad.export.bake import bake_graph
 from eventad.export.graph_branch import DET_PARTS, ConvBlock, GraphBranch, GraphDetHead
-from eventad.runtime.config import load_config
-from eventad.runtime.detection import dense_cells, dense_map
-from eventad.runtime.gnn import GraphNetwork, GraphState, StageGraph, build_structure
-from eventad.runtime.graph import GraphParams
-from eventad.runtime.pooling import pooled_positions
+from eventad.runtime.core.config import load_config
+from eventad.runtime.graph.detection_maps import dense_cells, dense_map
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.network import GraphNetwork, GraphState, StageGraph, build_structure
+from eventad.runtime.graph.voxel_pooling import pooled_positions
 from tests.conftest import random_events
 from tests.golden import GOLDEN, golden_state_dict, layout, load_npz
 from tests.tolerance import EPS32, f32_rtol
@@ -256,7 +256,7 @@ def test_module_names_and_shapes_mirror_dagr() -> None:
 def test_decode_uses_dagr_strides(stride: str, sx: float, sy: float) -> None:
     """paper scale 0 (10x14 map, 213x160): DAGr's stride is ceil(float32(1/10) * 160) = 16 on
     both axes (Net.strides), the box centre (j + reg_x) * 16; "per_axis" uses 213/14 in x."""
-    from eventad.runtime.detection import dagr_stride, decode_detections
+    from eventad.runtime.graph.detection_maps import dagr_stride, decode_detections
 
     assert [dagr_stride(10, 160), dagr_stride(5, 160)] == [16, 32]
     m = np.full((7, 10, 14), -20.0, np.float32)  # sigmoid(-20): nothing detected

@@ -8,9 +8,9 @@ import torch
 
 from eventad.export.bake import bake_graph
 from eventad.export.graph_branch import GraphBranch, GraphDetHead
-from eventad.runtime.config import load_config
-from eventad.runtime.gnn import GraphNetwork, build_structure
-from eventad.runtime.graph import GraphParams
+from eventad.runtime.core.config import load_config
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.network import GraphNetwork, build_structure
 from tests.conftest import random_events
 from tests.tolerance import EPS32, assert_close_max, graph_rtol
 
@@ -107,7 +107,7 @@ def test_empty_window_runs(rng):
     branch, head = GraphBranch(cfg).eval(), GraphDetHead(cfg).eval()
     arrays, meta = bake_graph(branch, head, cfg)
     net = GraphNetwork.from_arrays(arrays, meta)
-    from eventad.runtime.events import EVENT_DTYPE
+    from eventad.runtime.core.events import EVENT_DTYPE
 
     maps = [np.zeros((cfg.graph.widths[i + 1], 4, 4), np.float32) for i in range(5)]
     out = net.run(np.zeros(0, EVENT_DTYPE), maps)
@@ -120,7 +120,7 @@ def test_bad_batch_vector_is_an_input_error(rng):
     events = random_events(rng, 50, cfg.sensor.width, cfg.sensor.height)
     params = GraphParams.from_config(cfg)
     grids = [*cfg.graph.pool_grids, None]
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     with pytest.raises(InputError, match="batch"):
         build_structure(events, params, grids, batch=np.zeros(49, np.int64))
@@ -129,8 +129,8 @@ def test_bad_batch_vector_is_an_input_error(rng):
 
 
 def test_batched_structure_needs_a_map_per_frame(rng):
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.sampling import sample_nodes
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.graph.sampling import sample_nodes
 
     fmap = rng.normal(size=(4, 6, 8)).astype(np.float32)
     pos = rng.uniform(0, 1, size=(10, 3)).astype(np.float32)

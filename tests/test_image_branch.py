@@ -18,7 +18,7 @@ from eventad.export.image import (
     ResNet,
     resnet_map_sizes,
 )
-from eventad.runtime.config import load_config
+from eventad.runtime.core.config import load_config
 from tests.tolerance import EPS32
 
 # Published parameter counts (torchvision model cards) minus the ImageNet fc layer

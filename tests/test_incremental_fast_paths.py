@@ -12,8 +12,10 @@ import numba
 import numpy as np
 import pytest
 
-from eventad.runtime import graph, sampling, threads
-from eventad.runtime import incremental_kernels as ik
+from eventad.runtime.core import threads
+from eventad.runtime.graph import event_graph as graph
+from eventad.runtime.graph import sampling
+from eventad.runtime.incremental import update_kernels as ik
 from tests.conftest import random_events
 
 
@@ -174,7 +176,7 @@ def test_parallel_bookkeeping_kernels_are_the_serial_ones(rng):
             assert xp.tobytes() == xs.tobytes()  # signed zeros and NaN bits included
             np.testing.assert_array_equal(sp, ss)
     k64 = rng.standard_normal((25, 9, 7))
-    from eventad.runtime.spline import spline_basis
+    from eventad.runtime.graph.spline import spline_basis
 
     idx, w = spline_basis(rng.random((50, 2)), 5)
     ref = np.empty((50, 9, 7), np.float32)

@@ -12,12 +12,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.gnn import build_structure
-from eventad.runtime.graph import build_event_graph
-from eventad.runtime.incremental import IncrementalGNN, batch_macs, reference_forward
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import build_event_graph
+from eventad.runtime.graph.network import build_structure
+from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs, reference_forward
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import random_events
 from tests.tolerance import EPS32, graph_rtol
 
@@ -256,9 +256,9 @@ def test_bad_options(net):
 
 def _random_net(modes: list[str], reduces: list[str], seed: int = 0):
     """A random graph branch with chosen conv modes per stage and pooling reductions."""
-    from eventad.runtime.gnn import DetHead, GraphNetwork, SplineWeights, Stage
-    from eventad.runtime.graph import GraphParams
-    from eventad.runtime.spline import bake_lut, layer_max_offsets, saturation_radius
+    from eventad.runtime.graph.event_graph import GraphParams
+    from eventad.runtime.graph.network import DetHead, GraphNetwork, SplineWeights, Stage
+    from eventad.runtime.graph.spline import bake_lut, layer_max_offsets, saturation_radius
 
     rng = np.random.default_rng(seed)
     w, h, k = 320, 240, 5
@@ -323,7 +323,7 @@ def test_any_mode_and_reduction_per_stage(rng):
 
 def test_newest_events_leave_their_own_voxel_when_newer_ones_arrive(net):
     """DAGr gives the window's newest event (t/T = 1.0) a t voxel of its own; an update with newer
-    events moves the previous newest back into their (x, y) voxel (runtime/pooling.py)."""
+    events moves the previous newest back into their (x, y) voxel (runtime/graph/voxel_pooling.py)."""
 
     def events(xy_t):
         ev = np.zeros(len(xy_t), EVENT_DTYPE)
@@ -474,7 +474,7 @@ def test_lazy_reads_every_few_micro_batches_cost_less(net):
 
 
 def test_pair_count_kernel_equals_the_numpy_count(rng):
-    from eventad.runtime.incremental_kernels import update_pair_counts
+    from eventad.runtime.incremental.update_kernels import update_pair_counts
 
     for _ in range(20):
         m2 = int(rng.integers(1, 50))
@@ -494,7 +494,7 @@ def test_pair_count_kernel_equals_the_numpy_count(rng):
 
 
 def test_members_and_segment_max_kernels_equal_numpy(rng):
-    from eventad.runtime.incremental_kernels import members_by_voxel, segment_max
+    from eventad.runtime.incremental.update_kernels import members_by_voxel, segment_max
 
     m = 30
     vox = rng.integers(0, m, 400)
@@ -524,7 +524,7 @@ def test_members_and_segment_max_kernels_equal_numpy(rng):
 
 
 def test_pair_slots_round_trip_and_refuse_far_pairs(rng):
-    from eventad.runtime.incremental_kernels import pair_slots, slot_pairs
+    from eventad.runtime.incremental.update_kernels import pair_slots, slot_pairs
 
     nx, ny, nt1, ax, ay = 7, 5, 2, 2, 1
     nxy = nx * ny
@@ -548,7 +548,7 @@ def test_lazy_work_measurement_reads_at_frames_and_head_ticks(net):
     """measure_async_work(lazy=True): the pooled stages run at frames and head ticks only; the
     per-update MACs (a read counted at its boundary) add up to the layers' total, stage 0 is
     the eager count, and with reads rarer than micro-batches the pooled work is smaller."""
-    from eventad.runtime.async_work import measure_async_work
+    from eventad.runtime.capacity.layer_macs import measure_async_work
     from eventad.sim.writer import ClipOptions, simulate_clip
 
     clip = simulate_clip(ClipOptions(scenario="rush-out", seed=1, n_frames=30))
@@ -571,7 +571,7 @@ def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng
     """A small offset cache overflows on every request: each returned W(dx, dy) equals the one
     of an unbounded cache (the same basis product), entry 0 is the root weight, and only
     offsets missing from the cache are built (lutbuild MACs)."""
-    from eventad.runtime.incremental_gnn import MacCounter, _Conv
+    from eventad.runtime.incremental.network import MacCounter, _Conv
 
     w = net.stages[1].conv_a
     assert w.mode == "kernel"
@@ -598,8 +598,8 @@ def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng
 
 
 def test_basis_weight_kernel_is_the_einsum_bit_for_bit(rng):
-    from eventad.runtime.incremental_kernels import basis_weights
-    from eventad.runtime.spline import spline_basis
+    from eventad.runtime.graph.spline import spline_basis
+    from eventad.runtime.incremental.update_kernels import basis_weights
 
     k64 = rng.standard_normal((25, 9, 7))
     idx, w = spline_basis(rng.random((50, 2)), 5)

@@ -2,7 +2,7 @@
 
 After any updates with expiry the edges equal a causal rebuild of the live window (brute force,
 edge order included) and `build_event_graph` unless a pixel holds more than fifo_depth live
-events: causal insertion is the one documented difference (runtime/incremental_graph.py).
+events: causal insertion is the one documented difference (runtime/incremental/event_graph.py).
 """
 
 from __future__ import annotations
@@ -12,10 +12,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.graph import GraphParams, build_event_graph, search_insert, spiral_offsets
-from eventad.runtime.incremental_graph import IncrementalEventGraph, RowStore
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import (
+    GraphParams,
+    build_event_graph,
+    search_insert,
+    spiral_offsets,
+)
+from eventad.runtime.incremental.event_graph import IncrementalEventGraph, RowStore
 from tests.conftest import random_events
 from tests.golden import GOLDEN, layout, load_npz
 from tests.test_graph_builder import random_window, reference_graph

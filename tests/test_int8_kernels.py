@@ -1,5 +1,5 @@
-"""The int8 LUT kernel (runtime/int8_kernels.py): exact int32 sums, the same bits at any
-thread count, the same values as the integer formula of the int8 LUT conv (runtime/int8.py).
+"""The int8 LUT kernel (runtime/graph/int8_kernels.py): exact int32 sums, the same bits at any
+thread count, the same values as the integer formula of the int8 LUT conv (runtime/graph/int8_layers.py).
 
 Every reference is an int64 numpy brute force; the kernel's sums are integers, so the checks
 are equalities, not tolerances.
@@ -10,8 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime import int8, int8_kernels, kernels, threads
-from eventad.runtime.kernels import csr_lut_terms
+from eventad.runtime.core import threads
+from eventad.runtime.graph import int8_kernels
+from eventad.runtime.graph import int8_layers as int8
+from eventad.runtime.graph import message_kernels as kernels
+from eventad.runtime.graph.message_kernels import csr_lut_terms
 
 ACTS = (int8.ActQuant(0.02, 0, "int8"), int8.ActQuant(0.03, 77, "uint8"))
 LAYOUTS = (
@@ -125,7 +128,7 @@ def test_conv_rows_same_bits_any_thread_count(layout):
 
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_int8_lut_conv_equals_integer_formula(layout, monkeypatch):
-    """Int8SplineWeights.apply (mode "lut") = the int8 formula of runtime/int8.py's docstring:
+    """Int8SplineWeights.apply (mode "lut") = the int8 formula of runtime/graph/int8_layers.py's docstring:
     float32(root int32) s_x s_root + bias + float32(sum_e int32 messages) s_x s_lut, bit for bit
     (the grouped-by-LUT-row path it replaces computed exactly this), in either layout."""
     monkeypatch.setattr(int8_kernels, "HAS_VNNI", layout == "quads")
@@ -203,7 +206,7 @@ def test_lut_terms_match_csr_lut_terms(presorted):
 def test_int8_kernel_mode_conv_equals_unfused_layout():
     """Mode "kernel" with the root last in the fused product (kernel terms read in place) gives
     the bits of the root-first layout with a contiguous copy of the kernel terms."""
-    from eventad.runtime.kernels import basis_messages
+    from eventad.runtime.graph.message_kernels import basis_messages
 
     rng = np.random.default_rng(12)
     n, c_in, c_out, kk = 300, 33, 32, 25

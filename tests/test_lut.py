@@ -8,8 +8,8 @@ import itertools
 import numpy as np
 import pytest
 
-from eventad.runtime.config import load_config
-from eventad.runtime.spline import (
+from eventad.runtime.core.config import load_config
+from eventad.runtime.graph.spline import (
     bake_lut,
     edge_attributes,
     layer_max_offsets,

@@ -1,4 +1,4 @@
-"""Tests of eventad.runtime.metrics.
+"""Tests of eventad.runtime.eval.metrics.
 
 Ranking metrics (AUC, AP, AUC-Frame) are compared with scikit-learn, the independent reference,
 to 1e-12 on random and heavily tied scores. mTTA and mResponse are checked on small clips whose
@@ -18,8 +18,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.metrics import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.metrics import (
     MRESPONSE_THRESHOLDS,
     ClipScores,
     EvalOptions,
@@ -455,7 +455,7 @@ def test_evaluate_clips_table() -> None:
 
 def test_metrics_import_no_torch_no_sklearn() -> None:
     code = (
-        "import sys, eventad.runtime.metrics; "
+        "import sys, eventad.runtime.eval.metrics; "
         "print(int('torch' in sys.modules), int('sklearn' in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -25,8 +25,8 @@ def test_runtime_runs_without_torch(tiny_bundle):
         import eventad.runtime as rt
         for mod in pkgutil.walk_packages(rt.__path__, "eventad.runtime."):
             importlib.import_module(mod.name)
-        from eventad.runtime.bundle import load_bundle
-        from eventad.runtime.pipeline import OnnxBackend, run_clip
+        from eventad.runtime.model.bundle import load_bundle
+        from eventad.runtime.loops.batch import OnnxBackend, run_clip
         from tests.conftest import synthetic_clip
         b = load_bundle({str(tiny_bundle)!r})
         res = run_clip(synthetic_clip(n_frames=2), OnnxBackend(b), b.config)

@@ -35,9 +35,9 @@ from eventad.export.onnx_export import (
     export_head,
     macs_by_op,
 )
-from eventad.runtime.config import ModelConfig, load_config
-from eventad.runtime.errors import InputError
-from eventad.runtime.preprocess import preprocess_image
+from eventad.runtime.core.config import ModelConfig, load_config
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.model.preprocess import preprocess_image
 from tests.tolerance import EPS32, assert_close_max, weights_rtol
 
 CNN_OUTPUTS = ["fusion0", "fusion1", "fusion2", "fusion3", "fusion4", "det0", "det1"]
@@ -212,7 +212,7 @@ def test_cnn_paper_parity_and_macs(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("name", ["tiny", "paper"])
 def test_export_example_frame_is_the_runtime_preprocessing(name: str) -> None:
-    """smooth_frame goes through runtime/preprocess.py (the one place the normalisation lives):
+    """smooth_frame goes through runtime/model/preprocess.py (the one place the normalisation lives):
     it is a quantised uint8 frame / 255 in BGR order for the published mean 0 / std 1."""
     cfg = load_config(name)
     x = onnx_export.smooth_frame(cfg, 3).numpy()

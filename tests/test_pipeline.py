@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.pipeline import STAGES, OnnxBackend, run_clip
+from eventad.runtime.loops.batch import STAGES, OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import synthetic_clip
 
 
@@ -64,7 +64,7 @@ def test_frame_error_propagates(tiny_bundle, pipeline):
 def test_run_threads_flag(tiny_bundle, tmp_path, capsys):
     """`eventad run --threads 1` and `--threads 2` write the same rows; a negative count exits 2."""
     from eventad.cli import main
-    from eventad.runtime.threads import use_threads
+    from eventad.runtime.core.threads import use_threads
     from tests.test_run_inputs import _make_clip
 
     clip = _make_clip(tmp_path)

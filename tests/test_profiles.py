@@ -8,13 +8,13 @@ from importlib import resources
 
 import pytest
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.profiles import (
+from eventad.runtime.capacity.chip_profiles import (
     ASSUMPTION_NAMES,
     list_profiles,
     load_all_profiles,
     load_profile,
 )
+from eventad.runtime.core.errors import InputError
 
 EXPECTED = {
     "paper-parker",

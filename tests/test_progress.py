@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.progress import Progress
+from eventad.runtime.core.progress import Progress
 
 
 def test_progress_bar_callback_write_and_stages(capsys):

@@ -1,4 +1,4 @@
-"""Execution providers (runtime/sessions.py, `--providers` of run / eval / bench), on CPU:
+"""Execution providers (runtime/onnx/sessions.py, `--providers` of run / eval / bench), on CPU:
 the fallback order and the exit-2 error naming what onnxruntime reports."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import onnxruntime as ort
 import pytest
 
 from eventad.cli import main
-from eventad.runtime import sessions
-from eventad.runtime.errors import InputError
-from eventad.runtime.sessions import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.onnx import sessions
+from eventad.runtime.onnx.sessions import (
     CPU,
     ProviderChoice,
     parse_providers,

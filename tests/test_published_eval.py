@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.objects import frame_objects
-from eventad.runtime.pipeline import OnnxBackend, run_clip
-from eventad.runtime.sources import ArrayClip
+from eventad.runtime.io.run_inputs import ArrayClip
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
+from eventad.runtime.model.object_features import frame_objects
 from tests.conftest import synthetic_clip
 
 N_FRAMES = 12

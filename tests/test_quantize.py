@@ -15,9 +15,9 @@ from eventad.cli import main
 from eventad.quantize import accuracy, calibration, quantizer, trt_check
 from eventad.quantize.graph_int8 import ActivationObserver, entropy_threshold
 from eventad.quantize.options import QuantOptions
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.errors import InputError
-from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
 
 EVENT_KEEP = 0.02  # thin the simulated events: keeps the graph fast in tests
 
@@ -234,7 +234,7 @@ def test_int8_bundle_runs_in_the_runtime(int8_run, tiny_bundle, small_dataset):
     for name in ("cnn.onnx", "head.onnx"):
         chk = trt_check.check_onnx(b8.file(name))
         assert chk.ok and chk.dequantize_nodes > 0
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     clip = calibration.ClipSlice(read_clip(small_dataset / "test" / "rush-out-2"), 5, 4)
     r8 = run_clip(clip, OnnxBackend(b8), b8.config)

@@ -1,4 +1,4 @@
-"""Int8 graph layers in the runtime (runtime/int8.py): integer products, quantisers, layers.
+"""Int8 graph layers in the runtime (runtime/graph/int8_layers.py): integer products, quantisers, layers.
 
 Tolerances (issue 11, tests/tolerance.py): quantiser round trips are half a step plus the
 float32 rounding of the dequantised value (a few eps32 x its magnitude). The int8 layers sum
@@ -15,9 +15,10 @@ import pytest
 
 from eventad.export.exporter import synthetic_window
 from eventad.quantize.graph_int8 import graph_layer_names, observed_network, quantize_graph
-from eventad.runtime import host, int8
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.gnn import GraphNetwork, SplineWeights, spline_conv
+from eventad.runtime.core import host
+from eventad.runtime.graph import int8_layers as int8
+from eventad.runtime.graph.network import GraphNetwork, SplineWeights, spline_conv
+from eventad.runtime.model.bundle import load_bundle
 from tests.tolerance import EPS32, f32_dot_bound
 
 
@@ -50,9 +51,11 @@ def test_matmul_model_is_valid_onnx(form):
 @pytest.mark.parametrize("zp", [0, 128, 37])
 def test_integer_matmul_is_exact(engine, form, zp):
     """Each forced path against an int64 reference, full-range codes (u8s8 only where the
-    host's u8 x s8 kernels are exact: runtime/host.py; u8u8 and numpy on every host)."""
+    host's u8 x s8 kernels are exact: runtime/core/host.py; u8u8 and numpy on every host)."""
     if form == "u8s8" and host.host_cpu().native_integer_form() != "u8s8":
-        pytest.skip("onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/host.py)")
+        pytest.skip(
+            "onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/core/host.py)"
+        )
     rng = np.random.default_rng(zp)
     a = rng.integers(0, 256, (57, 130)).astype(np.uint8)
     b = rng.integers(-127, 128, (130, 45)).astype(np.int8)

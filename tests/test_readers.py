@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.readers import open_events, open_writer, write_dsec
-from eventad.runtime.readers.dat import read_dat
-from eventad.runtime.readers.dsec import iter_dsec, read_dsec
-from eventad.runtime.readers.npz import iter_npz, read_npz, write_npz
-from eventad.runtime.readers.v2e import read_v2e_h5, read_v2e_txt
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.io.readers import open_events, open_writer, write_dsec
+from eventad.runtime.io.readers.dat import read_dat
+from eventad.runtime.io.readers.dsec import iter_dsec, read_dsec
+from eventad.runtime.io.readers.npz import iter_npz, read_npz, write_npz
+from eventad.runtime.io.readers.v2e import read_v2e_h5, read_v2e_txt
 
 W, H = 64, 48
 
@@ -386,7 +386,7 @@ def test_info_stats_against_numpy(tmp_path):
     assert info["rate_p99_ev_per_s"] == pytest.approx(np.percentile(rates, 99))
     assert info["on_fraction"] == pytest.approx(p.mean())
     # the project's stream_stats module (written separately) gives the same rates
-    stream_stats = pytest.importorskip("eventad.runtime.stream_stats")
+    stream_stats = pytest.importorskip("eventad.runtime.capacity.stream_rates")
     ref = stream_stats.event_rate_stats(t)
     assert info["rate_mean_ev_per_s"] == pytest.approx(ref.mean_ev_per_s)
     assert info["rate_p99_ev_per_s"] == pytest.approx(ref.p99_ev_per_s)

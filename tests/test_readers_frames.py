@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.frames import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.frames import (
     ImageFolderFrames,
     VideoFrames,
     find_image_folder,

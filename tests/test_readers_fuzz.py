@@ -17,10 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE, validate_events
-from eventad.runtime.readers import open_events
-from eventad.runtime.readers.npz import write_npz
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE, validate_events
+from eventad.runtime.io.readers import open_events
+from eventad.runtime.io.readers.npz import write_npz
 from tests.test_readers import (
     H,
     W,

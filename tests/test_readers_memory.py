@@ -16,8 +16,8 @@ import pytest
 if not sys.platform.startswith("linux"):
     pytest.skip("peak-RSS probe reads /proc/self/status (Linux)", allow_module_level=True)
 
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.readers import open_writer
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.io.readers import open_writer
 
 N_EVENTS = 12_000_000  # 156 MB decoded as EVENT_DTYPE
 BLOCK = 1_000_000
@@ -61,7 +61,7 @@ def big_files(tmp_path_factory):
 
 PROBE = textwrap.dedent("""
     import json, sys
-    from eventad.runtime.readers import open_events
+    from eventad.runtime.io.readers import open_events
 
     def rss_mb():
         with open("/proc/self/status") as fh:
@@ -79,7 +79,7 @@ PROBE = textwrap.dedent("""
         for ev in it:
             n += len(ev)
     else:  # convert: stream into a writer, like `eventad convert`
-        from eventad.runtime.readers import open_writer
+        from eventad.runtime.io.readers import open_writer
         it = src.slices()
         first = next(it)
         with open_writer(out[0], src.width, src.height) as w:

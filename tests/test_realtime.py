@@ -13,11 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.errors import InputError
-from eventad.runtime.incremental import IncrementalGNN
-from eventad.runtime.pipeline import OnnxBackend, run_clip
-from eventad.runtime.realtime import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.incremental.reference import IncrementalGNN
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.loops.realtime import (
     ArraySource,
     RealtimeOptions,
     SyntheticStream,
@@ -26,6 +25,7 @@ from eventad.runtime.realtime import (
     run_clip_async,
     run_realtime,
 )
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import synthetic_clip
 from tests.tolerance import EPS32, max_abs_error, prob_bound, weights_rtol
 
@@ -287,7 +287,7 @@ def test_micro_batches_by_count_reach_the_same_state(backend, model):
 
 def _clip_run(clip, backend, cfg, opts, image=None):
     """run_realtime over a clip as run_clip_async builds it; ``image`` replaces the CNN call."""
-    from eventad.runtime.realtime import clip_feed, head_runner, stream_span
+    from eventad.runtime.loops.realtime import clip_feed, head_runner, stream_span
 
     feed = clip_feed(clip, backend, cfg)
     if image is not None:

@@ -17,10 +17,10 @@ import pytest
 from eventad.cli import main
 from eventad.reporting import plots
 from eventad.reporting.build import write_report
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import clip_series, write_run
-from eventad.runtime.metrics import ClipScores, evaluate_clips, throughput
-from eventad.runtime.pipeline import STAGES, ClipResult
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import clip_series, write_run
+from eventad.runtime.eval.metrics import ClipScores, evaluate_clips, throughput
+from eventad.runtime.loops.batch import STAGES, ClipResult
 
 FPS = 20.0
 

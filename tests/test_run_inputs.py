@@ -65,7 +65,7 @@ def test_events_only_mode(tiny_bundle, tmp_path, capsys):
 
 
 def test_events_outside_bundle_sensor(tiny_bundle, tmp_path, capsys):
-    from eventad.runtime.events import EVENT_DTYPE
+    from eventad.runtime.core.events import EVENT_DTYPE
 
     ev = np.zeros(3, EVENT_DTYPE)
     ev["x"] = [1, 2, 400]

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from eventad.export.model import TorchBackend, build_model
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.config import load_config
-from eventad.runtime.pipeline import OnnxBackend, run_clip
+from eventad.runtime.core.config import load_config
+from eventad.runtime.loops.batch import OnnxBackend, run_clip
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import synthetic_clip
 from tests.reference64 import Float64Backend
 from tests.tolerance import EPS32, assert_close_max, max_abs_error, prob_bound, weights_rtol

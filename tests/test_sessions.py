@@ -1,4 +1,5 @@
-"""runtime/sessions.py + runtime/qdq_cpu.py: the in-memory CPU rewrite of symmetric int8 QDQ.
+"""runtime/onnx/sessions.py + runtime/onnx/qdq_cpu_rewrite.py: the in-memory CPU rewrite of
+symmetric int8 QDQ.
 
 The model under test is built here with onnx.helper (a small conv net: conv-relu, conv + skip
 add, relu, maxpool, 1x1 conv, flatten, gemm) and quantized by onnxruntime.quantization in the
@@ -17,13 +18,13 @@ ort = pytest.importorskip("onnxruntime")
 
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from eventad.runtime.qdq_cpu import (  # noqa: E402
+from eventad.runtime.onnx.qdq_cpu_rewrite import (  # noqa: E402
     check_same_grid,
     encode_message,
     parse_message,
     rewrite_activation_qdq,
 )
-from eventad.runtime.sessions import create_session, session_info  # noqa: E402
+from eventad.runtime.onnx.sessions import create_session, session_info  # noqa: E402
 
 HW = 24
 
@@ -208,11 +209,13 @@ def test_outputs_exact_without_optimisations_and_within_a_step_with(s8_path, for
     original: equal bits. Optimised, onnxruntime fuses Q/DQ into integer kernels; exact integer
     sums leave only the rounding of one requantization: within one step of each output's grid
     (its scale s_out) of the unoptimised reference. u8s8 only where the host's u8 x s8 kernels
-    are exact (runtime/host.py); u8u8 on every host."""
-    from eventad.runtime.host import host_cpu
+    are exact (runtime/core/host.py); u8u8 on every host."""
+    from eventad.runtime.core.host import host_cpu
 
     if form == "u8s8" and host_cpu().native_integer_form() != "u8s8":
-        pytest.skip("onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/host.py)")
+        pytest.skip(
+            "onnxruntime's u8 x s8 kernel saturates on x86 without VNNI (runtime/core/host.py)"
+        )
     feeds = _inputs(3)
     ref = create_session(s8_path, cpu_qdq_rewrite=False, optimize=False)
     new = create_session(s8_path, optimize=False, integer_form=form)
@@ -236,7 +239,7 @@ def test_outputs_exact_without_optimisations_and_within_a_step_with(s8_path, for
 
 
 def test_host_form_is_the_default(s8_path, monkeypatch):
-    from eventad.runtime.host import FORM_ENV, host_cpu
+    from eventad.runtime.core.host import FORM_ENV, host_cpu
 
     monkeypatch.delenv(FORM_ENV, raising=False)
     assert session_info(create_session(s8_path)).integer_form == host_cpu().native_integer_form()
@@ -261,7 +264,7 @@ def test_stored_file_untouched_and_trt_ready(s8_path):
 
 
 def test_float_model_and_non_cpu_choice_are_not_rewritten(tmp_path, s8_path):
-    from eventad.runtime.sessions import ProviderChoice
+    from eventad.runtime.onnx.sessions import ProviderChoice
 
     onnx.save(_float_model(), tmp_path / "f.onnx")
     assert session_info(create_session(tmp_path / "f.onnx")).rewrite is None
@@ -375,7 +378,7 @@ def test_relu_and_maxpool_on_codes_equal_the_float_chain_on_every_code(s8_path):
 def _fold_chain(chain: bytes) -> bytes:
     """The `_fold_code_ops` pass applied to a uint8 DQ -> op -> Q chain (the form it meets
     after the zero-point rewrite): its nodes and initializers fed in as the rewrite does."""
-    from eventad.runtime import qdq_cpu as qc
+    from eventad.runtime.onnx import qdq_cpu_rewrite as qc
 
     top = qc.parse_message(chain)
     gi = next(k for k, (n, wt, _) in enumerate(top) if n == 7)

@@ -1,4 +1,4 @@
-"""`eventad simulate` / `eventad v2e` and the clip layout (sim/writer.py, runtime/clip.py)."""
+"""`eventad simulate` / `eventad v2e` and the clip layout (sim/writer.py, runtime/io/clip_folders.py)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.clip import TRACKS_DTYPE, read_clip, read_dataset
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE, validate_events
-from eventad.runtime.readers.npz import read_npz
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE, validate_events
+from eventad.runtime.io.clip_folders import TRACKS_DTYPE, read_clip, read_dataset
+from eventad.runtime.io.readers.npz import read_npz
 from eventad.sim.scenarios import SCENARIOS, build_scene
 from eventad.sim.writer import ClipOptions, dataset_plan, simulate_clip
 

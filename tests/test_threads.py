@@ -12,9 +12,12 @@ import numba
 import numpy as np
 import pytest
 
-from eventad.runtime import int8, kernels, sampling, threads
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.gnn import edge_terms, spline_conv
+from eventad.runtime.core import threads
+from eventad.runtime.graph import int8_layers as int8
+from eventad.runtime.graph import message_kernels as kernels
+from eventad.runtime.graph import sampling
+from eventad.runtime.graph.network import edge_terms, spline_conv
+from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import random_events
 from tests.tolerance import f32_dot_bound
 
@@ -296,7 +299,7 @@ def test_spline_conv_matches_float64(net):
     w = net.stages[0].conv_a
     x = rng.standard_normal((g.pos.shape[0], w.root.shape[0])).astype(np.float32)
     got = spline_conv(x, g.pos, g.src, g.dst, w, 320, 240, edge_terms(g.pos, g.src, g.dst, w, 1, 1))
-    from eventad.runtime.spline import lut_index
+    from eventad.runtime.graph.spline import lut_index
 
     rows = lut_index(g.pos[g.src, 0] - g.pos[g.dst, 0], g.pos[g.src, 1] - g.pos[g.dst, 1], w.radius)
     x64, t64 = x.astype(np.float64), w.table.astype(np.float64)
@@ -315,7 +318,7 @@ def test_spline_conv_matches_float64(net):
 def test_parallel_graph_search_is_the_serial_one(fifo_depth):
     """The batch builder's parallel search (per-pixel lists) gives search_insert's neighbours:
     clustered events, a time gate that cuts, and (fifo_depth 3) pixels over their queue depth."""
-    from eventad.runtime import graph
+    from eventad.runtime.graph import event_graph as graph
 
     rng = np.random.default_rng(fifo_depth)
     ev = random_events(rng, 25_000, 64, 48, duration_us=100_000)  # many events per pixel
@@ -347,7 +350,7 @@ def test_parallel_graph_search_is_the_serial_one(fifo_depth):
 
 
 def test_max_pooling_is_reduceat_any_thread_count():
-    from eventad.runtime.pooling import grid_pool, reduce_features
+    from eventad.runtime.graph.voxel_pooling import grid_pool, reduce_features
 
     rng = np.random.default_rng(9)
     ev = random_events(rng, 40_000, 320, 240)

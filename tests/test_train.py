@@ -32,12 +32,12 @@ from eventad.export.train import (
     train_samples,
     weighted_loss,
 )
-from eventad.runtime.bundle import load_bundle
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
-from eventad.runtime.objects import node_xy, object_feature_weights
-from eventad.runtime.pipeline import OnnxBackend
-from eventad.runtime.preprocess import preprocess_image
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.loops.batch import OnnxBackend
+from eventad.runtime.model.bundle import load_bundle
+from eventad.runtime.model.object_features import node_xy, object_feature_weights
+from eventad.runtime.model.preprocess import preprocess_image
 from tests.test_evaluate import RISKY, LabelledClip
 from tests.tolerance import EPS32, max_abs_error, prob_bound, weights_rtol
 

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
 from eventad.sim.v2e import PRESETS, V2EEmulator, V2EParams, emulate, lin_log, rgb_to_luma
 
 W, H = 40, 30

@@ -64,7 +64,7 @@ def weights_rtol(*modules, steps: int = 1, c: float = 4.0) -> float:
 
 
 def graph_rtol(net, c: float = 4.0) -> float:
-    """`f32_rtol` for a numpy `GraphNetwork` (runtime/gnn.py): per output of a spline conv,
+    """`f32_rtol` for a numpy `GraphNetwork` (runtime/graph/network.py): per output of a spline conv,
     K = (max_neighbors x 4 basis terms per edge (2 x 2 non-zero degree-1 B-splines; a LUT
     entry is 1) + 1 root) x C_in + 1 bias; depth = 3 weights per stage (conv_a, conv_b, skip)."""
     k = depth = 0

@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> dict:
     import tempfile
     from pathlib import Path
 
-    from eventad.runtime.atomic import atomic_path
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.atomic import atomic_path
+    from eventad.runtime.core.errors import InputError
 
     configs = [c for c in args.configs.split(",") if c]
     given = {}
@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def _export(config: str, tmp):
     from eventad.export.exporter import export_bundle
-    from eventad.runtime.config import load_config
+    from eventad.runtime.core.config import load_config
 
     out = tmp / f"bundle-{config}"
     export_bundle(load_config(config), out, seed=0)
@@ -252,7 +252,7 @@ def lut_kernel_isolated(
 
     import numpy as np
 
-    from eventad.runtime.kernels import csr_messages as _csr_messages
+    from eventad.runtime.graph.message_kernels import csr_messages as _csr_messages
 
     rng = np.random.default_rng(0)
     feats = np.maximum(rng.standard_normal((rows, c_in)), 0).astype(np.float32)
@@ -318,7 +318,7 @@ def throughput(
     deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing."""
     import numpy as np
 
-    from eventad.runtime.incremental import IncrementalGNN
+    from eventad.runtime.incremental.reference import IncrementalGNN
 
     t = events["t"]
     ticks = np.arange(t_start - warm_us, t_start + stream_us + micro_us, micro_us)
@@ -426,7 +426,7 @@ def thread_scaling(
     """``throughput`` at 1 thread and at every core (numba kernels), the outputs compared
     bitwise, and Amdahl's model from the two: parallel fraction p = (1 - t_n/t_1) / (1 - 1/n),
     speedup(k) = 1 / ((1 - p) + p / k), for k = 12 (AGX Orin's Cortex-A78AE cores)."""
-    from eventad.runtime import threads as graph_threads
+    from eventad.runtime.core import threads as graph_threads
 
     n_max = graph_threads.max_threads()
     threads = sorted({1, n_max})
@@ -452,8 +452,8 @@ def thread_scaling(
 def constant_rate_events(
     rate_hz: float, duration_us: int, width: int, height: int, blobs: int = 40, noise: float = 0.1
 ):
-    """The synthetic constant-rate stream (runtime/realtime.py SyntheticStream) as one array."""
-    from eventad.runtime.realtime import SyntheticStream
+    """The synthetic constant-rate stream (runtime/loops/realtime.py SyntheticStream) as one array."""
+    from eventad.runtime.loops.realtime import SyntheticStream
 
     src = SyntheticStream(rate_hz, duration_us, width, height, seed=5, blobs=blobs, noise=noise)
     return src.read_until(src.t_end)
@@ -471,7 +471,7 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
 
     import numpy as np
 
-    from eventad.runtime.incremental import IncrementalGNN, batch_macs
+    from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs
 
     window = 1_000_000
     maps = _random_maps(net)
@@ -546,7 +546,7 @@ def single_event_macs(
 
     import numpy as np
 
-    from eventad.runtime.incremental import IncrementalGNN
+    from eventad.runtime.incremental.reference import IncrementalGNN
 
     j = int(np.searchsorted(events["t"], t_start, side="right"))
     span = int(events["t"][min(j + count, events.size - 1)] - t_start) + 1
@@ -592,9 +592,9 @@ def _peak_rss_mb() -> float:
 
 
 def _overload_child(bundle: str, rate: float, stream_s: float, queue: int, cap: int) -> dict:
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.incremental import IncrementalGNN
-    from eventad.runtime.realtime import RealtimeOptions, SyntheticStream, run_realtime
+    from eventad.runtime.incremental.reference import IncrementalGNN
+    from eventad.runtime.loops.realtime import RealtimeOptions, SyntheticStream, run_realtime
+    from eventad.runtime.model.bundle import load_bundle
 
     b = load_bundle(bundle)
     net = b.graph_network()
@@ -673,10 +673,10 @@ def detection(
     """Detection delay with head updates every 5 ms vs at frames only, per rush-out seed."""
     import numpy as np
 
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
-    from eventad.runtime.pipeline import OnnxBackend
-    from eventad.runtime.realtime import RealtimeOptions, detection_delay_ms, run_clip_async
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.loops.batch import OnnxBackend
+    from eventad.runtime.loops.realtime import RealtimeOptions, detection_delay_ms, run_clip_async
+    from eventad.runtime.model.bundle import load_bundle
 
     b = load_bundle(bundle)
     cfg = b.config
@@ -785,8 +785,8 @@ def run_all(
 
     Each config's stream is the seed-0 rush-out clip simulated at that config's sensor size
     (``simulate_at(width, height)`` -> clip folder; clip_dirs[0] where the sizes match)."""
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     peak = host_peak_gmacs()
     clip = read_clip(clip_dirs[0])

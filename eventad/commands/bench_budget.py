@@ -3,8 +3,8 @@
 Per config (default tiny and paper, random-init bundles exported into a temp folder unless given
 with --bundle CONFIG=DIR), in one process:
 
-1. calibrate this host with that bundle (runtime/calibrate.py; with async, also
-   runtime/calibrate_async.py) before the runs and again after them; the host profile takes the
+1. calibrate this host with that bundle (runtime/capacity/host_calibration.py; with async, also
+   runtime/capacity/async_calibration.py) before the runs and again after them; the host profile takes the
    mean of the two (a shared host drifts). The graph stage (batch) and the incremental updates
    (async) are timed at the clip's midpoint: outside the first --frames frames when the clip is
    long enough, but the same stream;
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 HELP = "predicted (budget + host calibration) vs measured events/s of the batch runtime"
 TARGET_ERROR = 0.15
@@ -145,7 +145,7 @@ def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, 
     returns the prediction to make once the host profile is known."""
     import numpy as np
 
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         StreamLoad,
         estimate_work,
@@ -153,7 +153,7 @@ def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, 
         measure_event_graph,
         model_spec_from_manifest,
     )
-    from eventad.runtime.pipeline import OnnxBackend, run_clip
+    from eventad.runtime.loops.batch import OnnxBackend, run_clip
 
     sub, span, stream_s = _span(clip, frames)
     rate = span.shape[0] / stream_s
@@ -203,15 +203,15 @@ def _async(
     the prediction to make once the host profile is known."""
     import numpy as np
 
-    from eventad.runtime.async_work import measure_async_work
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         estimate_work,
         model_spec_from_manifest,
     )
-    from eventad.runtime.pipeline import OnnxBackend
-    from eventad.runtime.preprocess import preprocess_image
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async, stream_span
+    from eventad.runtime.capacity.layer_macs import measure_async_work
+    from eventad.runtime.loops.batch import OnnxBackend
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async, stream_span
+    from eventad.runtime.model.preprocess import preprocess_image
 
     sub, span, _ = _span(clip, frames)
     t0, t1 = stream_span(span["t"], sub.frame_times_us)
@@ -290,7 +290,7 @@ def _async_prediction(
 ) -> dict[str, Any]:
     import numpy as np
 
-    from eventad.runtime.budget import StreamLoad, evaluate_chip
+    from eventad.runtime.capacity.budget import StreamLoad, evaluate_chip
 
     row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     # per update: overhead + its counted MACs at the calibrated rate (+ CNN/head at frames and
@@ -332,7 +332,7 @@ def _async_prediction(
 
 def _mean_measurements(before: list, after: list) -> list:
     """Each measurement with the mean of its seconds in two calibrations (same work)."""
-    from eventad.runtime.calibrate import Measurement
+    from eventad.runtime.capacity.host_calibration import Measurement
 
     by_name = {m.name: m for m in after}
     return [
@@ -359,14 +359,14 @@ def _trial(
 ) -> dict[str, Any]:
     """Calibrate, run, calibrate again; predict with the mean of the two calibrations (a
     shared host drifts: the bracket keeps calibration and run at the same time)."""
-    from eventad.runtime.calibrate import (
+    from eventad.runtime.capacity.async_calibration import measure_async
+    from eventad.runtime.capacity.chip_profiles import load_profile
+    from eventad.runtime.capacity.host_calibration import (
         CalibrateOptions,
         calibrate,
         clip_window,
         write_host_profile,
     )
-    from eventad.runtime.calibrate_async import measure_async
-    from eventad.runtime.profiles import load_profile
 
     window = clip_window(clip.events, bundle.manifest["graph"]["window_us"])
     extra = []
@@ -425,7 +425,7 @@ def _one(
     prediction error is reported, every trial's error is listed (``errors``)."""
     import numpy as np
 
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(folder)
     trials = [
@@ -455,7 +455,7 @@ def _one(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     if not configs:

@@ -96,7 +96,7 @@ def _bundle(work: Path, log) -> Path:
     out = work / "tiny-bundle"
     if not (out / "manifest.json").is_file():
         from eventad.export.exporter import export_bundle
-        from eventad.runtime.config import load_config
+        from eventad.runtime.core.config import load_config
 
         log("exporting a random-init tiny bundle ...")
         export_bundle(load_config("tiny"), out, seed=0)
@@ -110,7 +110,7 @@ class _OpenProbe:
     source: Any
 
     def build(self):
-        from eventad.runtime.evaluate import ClipEvaluator, ClipEvaluatorSpec, EvaluateOptions
+        from eventad.runtime.eval.evaluate import ClipEvaluator, ClipEvaluatorSpec, EvaluateOptions
 
         t0 = time.perf_counter()
         ev = ClipEvaluator(ClipEvaluatorSpec(self.source, EvaluateOptions(threads=1)))
@@ -119,7 +119,7 @@ class _OpenProbe:
 
 
 def _identical(a: dict, b: dict) -> bool:
-    from eventad.runtime.evaluate import scored_rows
+    from eventad.runtime.eval.evaluate import scored_rows
 
     if list(scored_rows(a)) != list(scored_rows(b)):
         return False
@@ -134,10 +134,10 @@ def _identical(a: dict, b: dict) -> bool:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import tempfile
 
-    from eventad.runtime.engine import EngineOptions, FolderBytes, open_engine
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.evaluate import EvaluateOptions, evaluate_bundle
-    from eventad.runtime.progress import from_args
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.core.progress import from_args
+    from eventad.runtime.eval.evaluate import EvaluateOptions, evaluate_bundle
+    from eventad.runtime.eval.worker_pool import EngineOptions, FolderBytes, open_engine
 
     for flag, v in (
         ("--clips", args.clips),

@@ -10,7 +10,7 @@ the runtime loop (`eventad.quantize.calibration.record`), then two int8 bundles:
 (symmetric int8 activations, TensorRT's form, the default of `eventad quantize`) and ``u8``
 (``--no-symmetric``: uint8 activations). cnn.onnx and head.onnx run in four forms: ``fp32``;
 ``s8`` (the stored symmetric file as onnxruntime opens it: the old code); ``s8cpu`` (the same
-file with the runtime's in-memory uint8 rewrite, runtime/sessions.py: what `eventad run` does
+file with the runtime's in-memory uint8 rewrite, runtime/onnx/sessions.py: what `eventad run` does
 on the CPU provider); ``u8``. Times are the best of ``--reps`` passes over the recorded real
 inputs, the variants taking turns (`race`): cnn per frame, head per step (real object counts),
 graph layers per event window (structure built once, outside the timing), and each stage's
@@ -55,7 +55,7 @@ def _same_across_threads(path: Path, feeds: list, providers) -> bool:
     """s8cpu outputs at 1 and 2 intra-op threads, bit for bit, on every feed."""
     import numpy as np
 
-    from eventad.runtime.sessions import create_session
+    from eventad.runtime.onnx.sessions import create_session
 
     a, b = (create_session(path, threads=t, providers=providers) for t in (1, 2))
     return all(
@@ -68,7 +68,7 @@ def _same_unoptimised(path: Path, feeds: list, providers) -> bool:
     """With graph optimisations off, the rewritten and the stored file agree bit for bit."""
     import numpy as np
 
-    from eventad.runtime.sessions import create_session
+    from eventad.runtime.onnx.sessions import create_session
 
     a, b = (
         create_session(path, providers=providers, cpu_qdq_rewrite=r, optimize=False)
@@ -88,7 +88,7 @@ class _Capture:
     args: tuple | None = None
 
     def apply(self, x, pos, src, dst, width, height):
-        from eventad.runtime.gnn import spline_conv
+        from eventad.runtime.graph.network import spline_conv
 
         if self.args is None:
             self.args = (x.copy(), pos, src, dst, width, height)
@@ -134,8 +134,8 @@ def _stage_convs(st, a_in, b_in):
     """conv_a, conv_b and the skip product of one stage on their real inputs, as in
     GraphNetwork.run: fp32 shares the edge terms between the two convs; int8 starts with empty
     edge caches (its conv_a computes them, its conv_b reuses them)."""
-    from eventad.runtime import int8
-    from eventad.runtime.gnn import SplineWeights, edge_terms, spline_conv
+    from eventad.runtime.graph import int8_layers as int8
+    from eventad.runtime.graph.network import SplineWeights, edge_terms, spline_conv
 
     x, pos, src, dst, w, h = a_in
     int8.clear_edge_caches()
@@ -161,10 +161,10 @@ def bench_config(
     from eventad.quantize.builder import Int8Builder
     from eventad.quantize.calibration import ClipSlice, record
     from eventad.quantize.options import QuantOptions
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
-    from eventad.runtime.config import load_config
-    from eventad.runtime.sessions import create_session, session_info
+    from eventad.runtime.core.config import load_config
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
+    from eventad.runtime.onnx.sessions import create_session, session_info
 
     cfg = load_config(name)
     fp32_dir = work / f"{name}-fp32"
@@ -194,7 +194,7 @@ def bench_config(
         variants[tag] = load_bundle(builder.build((), work / f"{name}-int8-{tag}", overwrite=True))
     # cnn and head: onnxruntime sessions on the recorded inputs. s8 = the stored symmetric
     # file as onnxruntime opens it (the old code); s8cpu = the runtime's in-memory uint8 rewrite
-    # of that same file (runtime/sessions.py); u8 = a --no-symmetric bundle.
+    # of that same file (runtime/onnx/sessions.py); u8 = a --no-symmetric bundle.
     for comp, feeds in (("cnn", [{"frame": f} for f in rec.frames]), ("head", rec.head_feeds)):
         fns, sessions = {}, {}
         plan = (
@@ -313,7 +313,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     if args.frames < 1 or args.reps < 1 or args.threads < 0:
         raise InputError("--frames/--reps/--threads", "", expected=">= 1, >= 1, >= 0")
@@ -326,7 +326,7 @@ def run(args: argparse.Namespace) -> dict:
         for var in names:
             os.environ.setdefault(var, str(threads))
     from eventad.quantize.report import cpu_features
-    from eventad.runtime.int8 import set_integer_matmul_threads
+    from eventad.runtime.graph.int8_layers import set_integer_matmul_threads
 
     def log(s: str) -> None:
         print(s, file=sys.stderr, flush=True)
@@ -335,7 +335,7 @@ def run(args: argparse.Namespace) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     set_integer_matmul_threads(threads)
     if threads:  # numpy (and its BLAS pool) is loaded by now: the env variables came too late
-        from eventad.runtime.threads import graph_threads
+        from eventad.runtime.core.threads import graph_threads
 
         graph_threads(threads)
     t0 = time.perf_counter()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 
 def add_cadence_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:

@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from pathlib import Path
 
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.readers import open_events, open_writer
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.io.readers import open_events, open_writer
 
     out = Path(args.output)
     if out.exists() and not args.force:

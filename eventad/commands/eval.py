@@ -89,7 +89,7 @@ def add_engine_arguments(p: argparse.ArgumentParser) -> None:
 
 def engine_options(args: argparse.Namespace):
     """The EngineOptions of ``args`` (InputError for a bad combination)."""
-    from eventad.runtime.engine import EngineOptions
+    from eventad.runtime.eval.worker_pool import EngineOptions
 
     return EngineOptions(
         engine=args.engine, workers=args.workers, address=args.address, retries=args.retries
@@ -99,9 +99,14 @@ def engine_options(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.evaluate import EvaluateOptions, evaluate_bundle, summary_of, write_run
-    from eventad.runtime.metrics import EvalOptions
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.eval.evaluate import (
+        EvaluateOptions,
+        evaluate_bundle,
+        summary_of,
+        write_run,
+    )
+    from eventad.runtime.eval.metrics import EvalOptions
 
     ort_threads = apply_threads(args)  # graph kernels: set here; onnxruntime: per session
     providers = apply_providers(args)  # the default of every session evaluate_bundle makes
@@ -115,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
         published_eval=args.published_eval,
     )
 
-    from eventad.runtime.progress import from_args
+    from eventad.runtime.core.progress import from_args
 
     prog = from_args(args)  # a bar on stderr in every output mode; off with --quiet
     with prog.stage("evaluate"):

@@ -14,7 +14,7 @@ HELP = "export a checkpoint (or a seeded random init) to a verified deployment b
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from eventad.runtime.config import BUILTIN_CONFIGS
+    from eventad.runtime.core.config import BUILTIN_CONFIGS
 
     p.add_argument("checkpoint", nargs="?", help="checkpoint file (ours, EventAD or DAGr layout)")
     p.add_argument(
@@ -54,8 +54,8 @@ def _config(args: argparse.Namespace, log) -> tuple[object, object, dict | None]
     """(config, checkpoint or None, config report) for the command line."""
     from eventad.export.checkpoint import open_checkpoint
     from eventad.export.config_infer import compare, infer_config
-    from eventad.runtime.config import load_config
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.config import load_config
+    from eventad.runtime.core.errors import InputError
 
     if args.checkpoint is None:
         if args.config is None:
@@ -86,7 +86,7 @@ def _config(args: argparse.Namespace, log) -> tuple[object, object, dict | None]
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import InputError, require_module
+    from eventad.runtime.core.errors import InputError, require_module
 
     if (args.checkpoint is None) == (not args.random_init):
         raise InputError("--random-init", "give either a CHECKPOINT or --random-init (not both)")

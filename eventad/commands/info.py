@@ -45,9 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.bundle import is_bundle, load_bundle
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.readers import open_events
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.io.readers import open_events
+    from eventad.runtime.model.bundle import is_bundle, load_bundle
 
     if is_bundle(args.file):
         for flag, v in (("--width", args.width), ("--height", args.height)):

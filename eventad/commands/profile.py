@@ -5,7 +5,7 @@
     eventad profile --list
     eventad profile calibrate --out FILE.toml [--bundle BUNDLE [--clip DIR]] [--quick]
 
-`calibrate` measures this host (runtime/calibrate.py) and writes a ``host`` profile.
+`calibrate` measures this host (runtime/capacity/host_calibration.py) and writes a ``host`` profile.
 
 Without --events or --rate the paper's loads are used (~560k ev/s normal, 10M ev/s peak).
 docs/budget.md explains the model and every default.
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 HELP = "budget a bundle against chip profiles (required vs available TOPS, bandwidth, verdict)"
 
@@ -186,7 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _profiles(chip: str) -> list:
-    from eventad.runtime.profiles import load_all_profiles, load_profile
+    from eventad.runtime.capacity.chip_profiles import load_all_profiles, load_profile
 
     if chip == "all":
         return load_all_profiles()
@@ -213,13 +213,13 @@ def _sensor(manifest: dict[str, Any], source: Path) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         StreamLoad,
         budget_report,
         measure_event_graph,
     )
-    from eventad.runtime.profiles import load_all_profiles
+    from eventad.runtime.capacity.chip_profiles import load_all_profiles
 
     if args.list:
         return {"profiles": [p.summary() for p in load_all_profiles()]}
@@ -227,7 +227,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return run_calibrate(args)
     if args.bundle is None:
         raise InputError("BUNDLE", "a bundle folder is required (or use --list)")
-    from eventad.runtime.bundle import MANIFEST, load_bundle
+    from eventad.runtime.model.bundle import MANIFEST, load_bundle
 
     bundle = load_bundle(args.bundle)  # the one opening path: manifest + every file's sha256
     manifest = bundle.manifest
@@ -259,7 +259,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fps = 20.0 if args.fps is None else args.fps
     fps_source = "given (--fps)" if args.fps is not None else "default 20"
     if args.events is not None:
-        from eventad.runtime.stream_stats import event_rate_stats
+        from eventad.runtime.capacity.stream_rates import event_rate_stats
 
         events, frame_times, clip_objects, clip_fps = _read_stream(args.events, manifest, mpath)
         if args.objects is None and clip_objects is not None:
@@ -321,7 +321,7 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
     if Path(path).is_dir():
         import numpy as np
 
-        from eventad.runtime.clip import read_clip
+        from eventad.runtime.io.clip_folders import read_clip
 
         clip = read_clip(path)
         objects = (
@@ -330,18 +330,18 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path):
             else None
         )
         return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
-    from eventad.runtime.readers.npz import read_npz
+    from eventad.runtime.io.readers.npz import read_npz
 
     return read_npz(path, width, height), None, None, None
 
 
 def _measure_async(args: argparse.Namespace, events, frame_times, options):
     """Replay the first --measure-seconds of the stream through the bundle's incremental graph
-    branch (runtime/async_work.py). Without a clip, frames are assumed every 1 / fps s."""
+    branch (runtime/capacity/layer_macs.py). Without a clip, frames are assumed every 1 / fps s."""
     import numpy as np
 
-    from eventad.runtime.async_work import measure_async_work
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.capacity.layer_macs import measure_async_work
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(args.bundle)
     t = events["t"]
@@ -377,7 +377,7 @@ def write_chart(report: dict[str, Any], out: str | Path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     rows = [c for c in report["chips"] if c["available_tops"] is not None]
     if not rows:
@@ -414,18 +414,18 @@ def write_chart(report: dict[str, Any], out: str | Path) -> Path:
 
 def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
     """Measure this host and write a host profile to ``--out`` (validated by loading it)."""
-    from eventad.runtime.calibrate import (
+    from eventad.runtime.capacity.chip_profiles import load_profile
+    from eventad.runtime.capacity.host_calibration import (
         CalibrateOptions,
         calibrate,
         host_profile_path,
         write_host_profile,
     )
-    from eventad.runtime.profiles import load_profile
 
     if not args.out:
         raise InputError("--out", "calibrate needs --out FILE.toml")
     host_profile_path(args.out)
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(args.cal_bundle) if args.cal_bundle else None
     int8_bundle = load_bundle(args.cal_int8_bundle) if args.cal_int8_bundle else None
@@ -435,13 +435,13 @@ def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
     if args.clip:
         if bundle is None and int8_bundle is None:
             raise InputError("--clip", "only valid together with --bundle or --int8-bundle")
-        from eventad.runtime.calibrate import clip_window
-        from eventad.runtime.clip import read_clip
+        from eventad.runtime.capacity.host_calibration import clip_window
+        from eventad.runtime.io.clip_folders import read_clip
 
         events = read_clip(args.clip).events
         window = clip_window(events, (bundle or int8_bundle).manifest["graph"]["window_us"])
         if bundle is not None:  # the asynchronous runtime is float only
-            from eventad.runtime.calibrate_async import measure_async
+            from eventad.runtime.capacity.async_calibration import measure_async
 
             seg = 100_000 if args.quick else 250_000
             extra.append(lambda: measure_async(bundle, events, segment_us=seg))

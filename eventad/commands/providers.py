@@ -1,7 +1,7 @@
 """`--providers`: the ordered onnxruntime execution providers of run, eval and bench.
 
 Shared by those commands (like cadence.py): ``add_providers_argument`` adds the flag,
-``apply_providers`` resolves it (runtime/sessions.py: exit 2 naming what onnxruntime reports
+``apply_providers`` resolves it (runtime/onnx/sessions.py: exit 2 naming what onnxruntime reports
 when none is available; a note on stderr when a later one is used) and makes it the process
 default for every session the command creates.
 """
@@ -26,7 +26,7 @@ def add_providers_argument(p: argparse.ArgumentParser) -> None:
 def apply_providers(args: argparse.Namespace) -> dict:
     """Resolve ``args.providers``, set it as the default, return its JSON form (requested, used,
     available, note)."""
-    from eventad.runtime.sessions import set_default_providers
+    from eventad.runtime.onnx.sessions import set_default_providers
 
     choice = set_default_providers(getattr(args, "providers", None) or "cpu")
     if choice.note and not getattr(args, "json", False):

@@ -110,14 +110,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import require_module
+    from eventad.runtime.core.errors import require_module
 
     require_module("onnx", "quantize")
     require_module("onnxruntime.quantization", "quantize")
     from eventad.commands.eval import engine_options
     from eventad.quantize.options import QuantOptions
     from eventad.quantize.quantizer import quantize_bundle
-    from eventad.runtime.progress import from_args
+    from eventad.runtime.core.progress import from_args
 
     opts = QuantOptions(
         method=args.method,

@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import InputError, require_module
+    from eventad.runtime.core.errors import InputError, require_module
 
     if args.max_clips < 1:
         raise InputError("--max-clips", "", expected=">= 1", got=args.max_clips)

@@ -82,9 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.pipeline import OnnxBackend, run_clip
-    from eventad.runtime.sources import open_run_input
+    from eventad.runtime.io.run_inputs import open_run_input
+    from eventad.runtime.loops.batch import OnnxBackend, run_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     providers = apply_providers(args)  # first: a missing provider is exit 2 before any work
     bundle = load_bundle(args.bundle)
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> dict:
             print(f"\rframe {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
     if args.published_eval and args.mode == "async":
-        from eventad.runtime.errors import InputError
+        from eventad.runtime.core.errors import InputError
 
         raise InputError(
             "--published-eval", "reproduces the batch test script", expected="--mode batch"
@@ -136,8 +136,8 @@ def run(args: argparse.Namespace) -> dict:
 def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
     import json
 
-    from eventad.runtime.atomic import atomic_path
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+    from eventad.runtime.core.atomic import atomic_path
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async
 
     micro_batch_ms, head_rate_ms = cadence(args)
     opts = RealtimeOptions(

@@ -65,8 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.progress import from_args
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.core.progress import from_args
     from eventad.sim import writer
 
     prog = from_args(args)  # stderr in every output mode; off with --quiet

@@ -1,7 +1,7 @@
 """`--threads`: CPU threads of run and eval (graph kernels and onnxruntime sessions).
 
 Shared by those commands (like providers.py): ``add_threads_argument`` adds the flag,
-``apply_threads`` checks it, sets the graph kernels' count (runtime/threads.py) and returns the
+``apply_threads`` checks it, sets the graph kernels' count (runtime/core/threads.py) and returns the
 onnxruntime intra-op count to give each session (None: onnxruntime's default, every core).
 Results do not depend on the count (docs/threads.md).
 """
@@ -23,8 +23,8 @@ def add_threads_argument(p: argparse.ArgumentParser) -> None:
 
 def apply_threads(args: argparse.Namespace) -> int | None:
     """Validate ``args.threads``, set the graph kernels' count; the onnxruntime count or None."""
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.threads import graph_threads
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.core.threads import graph_threads
 
     n = getattr(args, "threads", 0) or 0
     if n < 0:

@@ -65,8 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
-    from eventad.runtime.config import load_config
-    from eventad.runtime.errors import InputError, require_module
+    from eventad.runtime.core.config import load_config
+    from eventad.runtime.core.errors import InputError, require_module
 
     out = Path(args.out)
     if out.exists() and not args.force:

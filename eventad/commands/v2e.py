@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _params(args: argparse.Namespace):
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     base = PRESETS[args.preset]
     changes = {
@@ -71,7 +71,7 @@ def _frame_folder(folder: Path, fps: float | None):
     """(list of image paths, timestamps us) of a frame folder."""
     import numpy as np
 
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if len(paths) < 2:
@@ -112,7 +112,7 @@ def _frame_folder(folder: Path, fps: float | None):
 def _iter_folder(paths, times):
     import cv2
 
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     for p, t in zip(paths, times, strict=True):
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
@@ -124,7 +124,7 @@ def _iter_folder(paths, times):
 def _iter_video(path: Path, fps: float | None):
     import cv2
 
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
@@ -150,9 +150,9 @@ def _iter_video(path: Path, fps: float | None):
 def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.events import EVENT_DTYPE
-    from eventad.runtime.readers.npz import write_npz
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.core.events import EVENT_DTYPE
+    from eventad.runtime.io.readers.npz import write_npz
     from eventad.sim.v2e import V2EEmulator, rgb_to_luma
 
     params = _params(args)

@@ -29,10 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.errors import InputError
-    from eventad.runtime.verify import open_reference, verify_bundle
-    from eventad.runtime.verify_stages import STAGES
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.model.bundle import load_bundle
+    from eventad.runtime.verify.compare import open_reference, verify_bundle
+    from eventad.runtime.verify.stages import STAGES
 
     if not args.factor > 0:
         raise InputError("--factor", "", expected="> 0", got=args.factor)

@@ -28,7 +28,7 @@ from eventad.reporting.document import (
     write_text,
 )
 from eventad.reporting.runs import ReportInputs, Run, find_inputs, reference_run
-from eventad.runtime.atomic import atomic_dir
+from eventad.runtime.core.atomic import atomic_dir
 
 CLIPS_PER_FIGURE = 12
 TABLE_COLUMNS = (
@@ -236,7 +236,7 @@ def _latency_section(runs: list[Run], out: Path, blocks: list[Block]) -> list[st
     blocks.append(
         Para(
             "Wall time of each stage of the runtime loop for every frame "
-            "(`eventad.runtime.pipeline.run_clip`): preprocess (frame read + resize "
+            "(`eventad.runtime.loops.batch.run_clip`): preprocess (frame read + resize "
             "+ normalise), cnn (cnn.onnx), graph (event graph + LUT graph layers), "
             "objects (object features), head (head.onnx), total (the whole frame, "
             "detection decoding included)."
@@ -408,7 +408,7 @@ def write_report(
     runs = inputs.runs
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
-        from eventad.runtime.errors import InputError
+        from eventad.runtime.core.errors import InputError
 
         raise InputError(out_dir, "already exists (use --force to replace it)")
     ref = reference_run(runs)

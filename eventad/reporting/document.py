@@ -131,7 +131,7 @@ def to_html(blocks: list[Block], title: str) -> str:
 
 def write_text(path: Path, text: str) -> None:
     """Atomic text write."""
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import require_module
+from eventad.runtime.core.errors import require_module
 
 RISKY = "#d62728"
 OTHER = "#9a9a9a"
@@ -57,7 +57,7 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

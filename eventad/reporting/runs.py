@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.evaluate import SUMMARY_FILE, read_run
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.evaluate import SUMMARY_FILE, read_run
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,7 +1,7 @@
 """Host calibration of the asynchronous runtime: its achieved MAC rate and its fixed cost per
 micro-batch update, measured on a real stream.
 
-``measure_async`` times ``IncrementalGNN.update`` (runtime/incremental_gnn.py), the kernels the
+``measure_async`` times ``IncrementalGNN.update`` (runtime/incremental/network.py), the kernels the
 asynchronous loop runs, in two regimes of one stream, after a warm-up that fills the window:
 
     segment: updates of ``micro_batch_us`` over ``segment_us`` ending at the stream's midpoint
@@ -14,7 +14,7 @@ and solves the two-point model  T = n * overhead + M / rate  for (overhead, rate
     [n_1    M_1  ] [1 / rate] = [T_1  ]
 
 If the solution has a negative overhead (noise), overhead = 0 and rate = M_seg / T_seg. MACs are
-the runtime's own counters (the budget counts the same MACs: runtime/async_work.py). Image
+the runtime's own counters (the budget counts the same MACs: runtime/capacity/layer_macs.py). Image
 features are those of cnn.onnx on a zero frame (their values only change which rows change).
 """
 
@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-from eventad.runtime.calibrate import Measurement, zero_frame_maps
-from eventad.runtime.errors import InputError
+from eventad.runtime.capacity.host_calibration import Measurement, zero_frame_maps
+from eventad.runtime.core.errors import InputError
 
 
 def _timed_updates(gnn, events: np.ndarray, bounds: np.ndarray) -> tuple[int, int, float]:
@@ -68,7 +68,7 @@ def measure_async(
     """``async_graph`` (work = 2 x MACs, seconds net of the fixed overhead) and
     ``update_overhead`` (work = updates, seconds = updates x overhead) on sorted ``events``
     (EVENT_DTYPE) of one stream; the layout runtime/calibrate.profile_toml reads."""
-    from eventad.runtime.incremental_gnn import IncrementalGNN
+    from eventad.runtime.incremental.network import IncrementalGNN
 
     t = events["t"]
     window_us = int(bundle.config.graph.window_us)

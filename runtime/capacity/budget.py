@@ -5,13 +5,13 @@ FLOPs = 2 x MACs; a chip's "TOPS"/"TFLOPS" are 1e12 ops/s with ops = FLOP-equiva
 required TOPS = 2 x MACs/s / 1e12 whatever the precision.
 
 Work per event (graph branch) comes from one of three sources:
-* the asynchronous runtime's counters on a stream (runtime/async_work.py): MACs per layer as
+* the asynchronous runtime's counters on a stream (runtime/capacity/layer_macs.py): MACs per layer as
   counted, rows and messages per event from them;
 * batch graphs measured on the stream (``measure_event_graph``): degree d_l and node ratio r_l;
 * analytically, per layer l with node ratio r_l and mean degree d_l (in-edges per node), for
   each spline conv with input width c, per node:
     mode "lut":     d_l * c * C_out          one LUT row (c x C_out) times x_src per message
-    mode "kernel":  K^2 * c * C_out          z = x @ all K^2 folded kernels (runtime/gnn.py)
+    mode "kernel":  K^2 * c * C_out          z = x @ all K^2 folded kernels (runtime/graph/network.py)
                   + d_l * 4 * C_out          4 non-zero basis products per edge combine z rows
   + c * C_out root weight, plus C_in * C_out for the skip linear; conv_a takes c = C_in, conv_b
   c = C_out; MACs per event = sum_l r_l * MACs per node (times fps * window_us / 1e6 for batch
@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.profiles import ComputeFigure, Profile, load_profile
-from eventad.runtime.stream_stats import RateStats
+from eventad.runtime.capacity.chip_profiles import ComputeFigure, Profile, load_profile
+from eventad.runtime.capacity.stream_rates import RateStats
+from eventad.runtime.core.errors import InputError
 
 FLOPS_PER_MAC = 2
 INDEX_BYTES_PER_EDGE = 4  # one int32 source index per edge
@@ -386,9 +386,9 @@ def measure_event_graph(
     up to ``max_windows`` evenly spaced batch windows [t0 + k w, t0 + (k+1) w) of ``events``
     (EVENT_DTYPE, sorted) and count nodes and edges per layer, summed over the windows.
     w = manifest graph.window_us; graph parameters from manifest["config"]."""
-    from eventad.runtime.config import config_from_dict
-    from eventad.runtime.gnn import build_structure
-    from eventad.runtime.graph import GraphParams
+    from eventad.runtime.core.config import config_from_dict
+    from eventad.runtime.graph.event_graph import GraphParams
+    from eventad.runtime.graph.network import build_structure
 
     cfg = config_from_dict(_get(manifest, "config", source, dict), f"{source}: config")
     params = GraphParams.from_config(cfg)

@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 SCHEMA_VERSION = 1
 KINDS = ("paper-table", "module", "host")

@@ -10,7 +10,7 @@ until ``min_time_s`` has passed; CalibrateOptions), fp32:
 * ``lut``: ``runtime/gnn.spline_conv`` in mode "lut" on a synthetic graph of N nodes with d
   in-edges each (`lut_graph`: spatial neighbours within the LUT radius, node order shuffled;
   dense non-zero features [N, c]); MACs counted as the budget counts them
-  (runtime/budget.py): (d + 1) c C_out per node. The per-stage edge terms (LUT rows) are
+  (runtime/capacity/budget.py): (d + 1) c C_out per node. The per-stage edge terms (LUT rows) are
   computed once, untimed, as GraphNetwork.run shares them between a stage's two convs.
   Widths c, C_out and the LUT come from the bundle's conv1.conv_a when a bundle is given.
 * ``frame`` (bundle only): cnn.onnx on a zero frame and head.onnx for ``objects`` objects
@@ -22,11 +22,11 @@ until ``min_time_s`` has passed; CalibrateOptions), fp32:
 
 int8 (ops = 2 x MACs, as the FLOPs):
 
-* ``dense_int8``: the runtime's integer product (runtime/int8.py ``integer_matmul()``:
+* ``dense_int8``: the runtime's integer product (runtime/graph/int8_layers.py ``integer_matmul()``:
   onnxruntime MatMulInteger, uint8 codes [n, n] x int8 [n, n] -> int32, zero point 128); 2 n^3.
 * ``lut_int8``: ``Int8SplineWeights.apply`` (mode "lut": edges grouped by LUT row, one uint8 x
   int8 product per row, int32 sums) on the same graph, widths and work count as ``lut``; the
-  int8 bundle's conv1.conv_a when given, else ``lut``'s weights quantised with runtime/int8.py's
+  int8 bundle's conv1.conv_a when given, else ``lut``'s weights quantised with runtime/graph/int8_layers.py's
   ``quantize_weight`` (per channel) and a symmetric activation scale. The edge grouping is
   cached after the warm-up call (the runtime computes it once per stage), like ``lut``'s rows.
 * ``frame_int8`` (int8 bundle): its QDQ cnn.onnx + head.onnx, as ``frame``.
@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9-]*$")
 
@@ -159,7 +159,7 @@ def measure_bandwidth(mib: int, repeats: int, min_time_s: float = 0.0) -> Measur
 
 def _lut_weights(bundle):
     """conv1.conv_a of the bundle (SplineWeights, mode lut), or a synthetic 32 -> 32 LUT."""
-    from eventad.runtime.gnn import SplineWeights
+    from eventad.runtime.graph.network import SplineWeights
 
     if bundle is not None:
         conv = bundle.graph_network().stages[0].conv_a
@@ -182,9 +182,9 @@ def _lut_weights(bundle):
 
 def _int8_lut_weights(int8_bundle, bundle):
     """(Int8SplineWeights mode lut, what): the int8 bundle's conv1.conv_a when it is an int8
-    LUT layer, else `_lut_weights(bundle)` quantised with runtime/int8.py's helpers (weights
+    LUT layer, else `_lut_weights(bundle)` quantised with runtime/graph/int8_layers.py's helpers (weights
     per channel, symmetric activations of scale 1/127)."""
-    from eventad.runtime import int8
+    from eventad.runtime.graph import int8_layers as int8
 
     if int8_bundle is not None:
         conv = int8_bundle.graph_network().stages[0].conv_a
@@ -242,7 +242,7 @@ def measure_lut(
     nodes: int, degree: int, repeats: int, bundle=None, min_time_s: float = 0.0
 ) -> Measurement:
     """spline_conv (mode lut) on `lut_graph`; FLOPs = 2 (d + 1) c C_out per node."""
-    from eventad.runtime.gnn import edge_terms, spline_conv
+    from eventad.runtime.graph.network import edge_terms, spline_conv
 
     w, what = _lut_weights(bundle)
     _, c, co = w.table.shape
@@ -266,7 +266,7 @@ def measure_lut_int8(
 ) -> Measurement:
     """Int8SplineWeights.apply (mode lut) on the same graph as `measure_lut`; ops = 2 (d + 1)
     c C_out per node. Features are codes != the zero point, dequantised (no zero rows)."""
-    from eventad.runtime.int8 import integer_matmul
+    from eventad.runtime.graph.int8_layers import integer_matmul
 
     w, what = _int8_lut_weights(int8_bundle, bundle)
     _, c, co = w.table_q.shape
@@ -289,7 +289,7 @@ def measure_lut_int8(
 def measure_matmul_int8(n: int, repeats: int, min_time_s: float = 0.0) -> Measurement:
     """The runtime's integer product (onnxruntime MatMulInteger where exact): uint8 [n, n] x
     int8 [n, n] -> int32, zero point 128; ops = 2 n^3."""
-    from eventad.runtime.int8 import SYMMETRIC_ZERO_POINT, integer_matmul
+    from eventad.runtime.graph.int8_layers import SYMMETRIC_ZERO_POINT, integer_matmul
 
     rng = np.random.default_rng(0)
     a = rng.integers(0, 256, (n, n)).astype(np.uint8)
@@ -306,7 +306,7 @@ def measure_matmul_int8(n: int, repeats: int, min_time_s: float = 0.0) -> Measur
 
 def zero_frame_maps(bundle) -> list[np.ndarray]:
     """The 5 fusion maps [C, h, w] of the bundle's cnn.onnx on an all-zero frame (CPU)."""
-    from eventad.runtime.sessions import create_session
+    from eventad.runtime.onnx.sessions import create_session
 
     cnn = create_session(bundle.file("cnn.onnx"), providers="cpu")
     outs = dict(zip([o.name for o in cnn.get_outputs()], cnn.run(None, _feed(cnn, {}))))
@@ -333,7 +333,7 @@ def measure_graph_stage(
     FLOPs = 2 x the budget's graph MACs for the window's measured node and edge counts
     (budget.estimate_work on budget.measure_graph), so the rate is directly the budget's rate.
     """
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         LAYER_NAMES,
         BudgetOptions,
         estimate_work,
@@ -384,7 +384,7 @@ def measure_onnx(
     """cnn.onnx once + head.onnx for ``objects`` objects; FLOPs = 2 x manifest MACs.
     ``before``: untimed call ahead of each timed one (the graph stage, as in the batch loop).
     An int8 bundle's QDQ models run the same way (``name`` "frame_int8")."""
-    from eventad.runtime.sessions import create_session
+    from eventad.runtime.onnx.sessions import create_session
 
     # the host's CPU, as the runtime runs it there (int8 QDQ: the in-memory uint8 rewrite)
     cnn = create_session(bundle.file("cnn.onnx"), providers="cpu")
@@ -514,7 +514,7 @@ def profile_toml(name: str, measurements: list[Measurement], when: datetime | No
         'status = "released"',
         f"source = {_s(src)}",
         f"notes = [{_s('CPU: ' + cpu)}, {_s('measured ' + stamp)}, "
-        f"{_s(what + ', median of the timed runs; see runtime/calibrate.py')}]",
+        f"{_s(what + ', median of the timed runs; see runtime/capacity/host_calibration.py')}]",
         "",
         "[hardware]",
         f"cpu = {_s(cpu)}",
@@ -625,7 +625,7 @@ def host_profile_path(out: str | Path) -> Path:
 
 def write_host_profile(out: str | Path, measurements: list[Measurement]) -> Path:
     """Write the profile to ``out`` (.toml; its stem is the profile name) atomically."""
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     path = host_profile_path(out)
     with atomic_path(path) as tmp:

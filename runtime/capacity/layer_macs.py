@@ -1,6 +1,6 @@
 """Work of the asynchronous runtime on a stream, read from its own MAC counters.
 
-``measure_async_work`` replays a stream through ``IncrementalGNN`` (runtime/incremental_gnn.py)
+``measure_async_work`` replays a stream through ``IncrementalGNN`` (runtime/incremental/network.py)
 with the update boundaries the asynchronous loop uses (runtime/realtime.update_boundaries:
 micro-batch ends, head ticks, frame times) and records, per graph layer, what the counters
 ``<stage>.<conv>.{msg,root,lutbuild}`` and ``<stage>.skip`` say:
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -167,8 +167,8 @@ def measure_async_work(
     ``lazy``: the state computes stages 1..4 only when read (IncrementalGNN ``lazy``); they are
     read at every frame and every head tick (the loop reads them there while a track is
     visible), and a read's MACs count in the update at that boundary."""
-    from eventad.runtime.incremental_gnn import IncrementalGNN
-    from eventad.runtime.realtime import RealtimeOptions, stream_span, update_boundaries
+    from eventad.runtime.incremental.network import IncrementalGNN
+    from eventad.runtime.loops.realtime import RealtimeOptions, stream_span, update_boundaries
 
     t = events["t"]
     frames = np.asarray(frame_times_us, np.int64)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 DEFAULT_WINDOW_US = 10_000
 

@@ -16,7 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 BUILTIN_CONFIGS = ("tiny", "paper", "dagr-n", "dagr-s", "dagr-l")
 

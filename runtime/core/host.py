@@ -3,8 +3,8 @@
 One place decides every host-dependent int8 choice (docs/threads.md, "What each host runs"):
 
 - onnxruntime's integer form (`integer_form`), used by the CNN/head int8 sessions
-  (runtime/sessions.py, the CPU QDQ rewrite) and by the graph's ``MatMulInteger``
-  (runtime/int8.py):
+  (runtime/onnx/sessions.py, the CPU QDQ rewrite) and by the graph's ``MatMulInteger``
+  (runtime/graph/int8_layers.py):
   * ``"u8s8"`` (uint8 activations x int8 weights) where the host's kernels sum u8 x s8 products
     exactly: x86-64 with AVX-512 VNNI or AVX-VNNI (``vpdpbusd`` accumulates into int32), and
     every non-x86 CPU (aarch64 NEON ``sdot``/``udot`` and widening multiply-adds accumulate into
@@ -14,7 +14,7 @@ One place decides every host-dependent int8 choice (docs/threads.md, "What each 
     saturate (90 % of a full-range product wrong, measured); its U8U8 kernel widens to int16
     first (``vpmaddwd``) and is exact.
   ``EVENTAD_INT8_FORM=u8s8|u8u8`` overrides the choice (tests force both on any host).
-- the graph's own int8 kernel layout (runtime/int8_kernels.py ``HAS_VNNI``): VNNI quads on
+- the graph's own int8 kernel layout (runtime/graph/int8_kernels.py ``HAS_VNNI``): VNNI quads on
   avx512vnni hosts when numba compiles for the host, else the portable int16-pair IR.
 
 Features come from LLVM's view of the host (``llvmlite.binding.get_host_cpu_features``), the

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 
 def read_json(path: str | Path, *, want_object: bool = True) -> Any:

@@ -2,7 +2,7 @@
 
 ``graph_threads(n)`` sets it (None or 0: every core, ``os.cpu_count()`` capped by numba's
 ``NUMBA_NUM_THREADS``) and returns the count in effect; ``use_threads(n)`` sets it for a
-``with`` block. The parallel kernels (runtime/kernels.py, numba ``prange`` over destination
+``with`` block. The parallel kernels (runtime/graph/message_kernels.py, numba ``prange`` over destination
 rows) call ``apply()`` first: ``numba.set_num_threads`` is per calling thread, so a worker
 thread that runs graph work gets the process-wide count too, not numba's default.
 
@@ -66,7 +66,9 @@ def graph_threads(n: int | None = None) -> int:
         changed = count != _THREADS
         _THREADS = count
     if changed:
-        from eventad.runtime import int8  # lazy: int8 imports the kernels, which import this
+        from eventad.runtime.graph import (
+            int8_layers as int8,  # lazy: int8 imports the kernels, which import this
+        )
 
         int8.set_integer_matmul_threads(count)
         _set_blas_threads(count)
@@ -103,7 +105,7 @@ def use_threads(n: int | None) -> Iterator[int]:
         yield graph_threads(n)
     finally:
         if old is None:
-            from eventad.runtime import int8
+            from eventad.runtime.graph import int8_layers as int8
 
             with _LOCK:
                 _THREADS = None

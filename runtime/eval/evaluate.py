@@ -1,8 +1,8 @@
 """Evaluate a bundle on a dataset split: the runtime loop over every clip, then the paper's table.
 
-``evaluate_bundle(bundle, dataset, split)`` runs `eventad.runtime.pipeline.run_clip` with the
+``evaluate_bundle(bundle, dataset, split)`` runs `eventad.runtime.loops.batch.run_clip` with the
 bundle's `OnnxBackend` over every clip of the split (the same loop as `eventad run`), turns the
-per-object scores *exactly as produced* into `eventad.runtime.metrics.ClipScores` and computes
+per-object scores *exactly as produced* into `eventad.runtime.eval.metrics.ClipScores` and computes
 `evaluate_clips`. ``EvaluateOptions.score`` picks the score: ``"prob"`` (default: softmax
 probability from head.onnx) or ``"logit"`` (the raw anomaly logit ``logits[:, 1]``, what
 EventAD's utils/test.py evaluates and thresholds at 0.5). The metrics take scores in [0, 1], so a
@@ -22,12 +22,12 @@ head_state.py) is passed to `run_clip`.
   of one frame of that clip (stage "total" of `run_clip`, microseconds), so the response is
   (T_detection - T_occurrence) in stream time plus the measured per-frame latency.
 
-Where clips run: ``engine`` (`eventad.runtime.engine`): serial (this process) or Ray (one task
+Where clips run: ``engine`` (`eventad.runtime.eval.worker_pool`): serial (this process) or Ray (one task
 per clip on a pool of actors). Both run the same per-clip function (`ClipEvaluator`: opens the
 bundle once per process) and the same merge (`merge_outcomes`, clips in the split's order), so
 the rows and score metrics do not depend on the engine; a clip that raises is reported in
 ``clips_failed`` and left out (docs/scale.md). ``dataset_dir`` may be a DoTA or ROL folder
-(`eventad.runtime.datasets`).
+(`eventad.runtime.io.dataset_layouts`).
 
 Object labels come from the clip (`Clip.object_labels`: risky track inside the anomaly window).
 The result also carries per-clip score series and per-frame stage latencies for the report;
@@ -47,17 +47,17 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.atomic import atomic_dir
-from eventad.runtime.errors import InputError
-from eventad.runtime.head_state import check_score_mode
-from eventad.runtime.metrics import (
+from eventad.runtime.core.atomic import atomic_dir
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.eval.metrics import (
     ClipScores,
     EvalOptions,
     Throughput,
     evaluate_clips,
     throughput,
 )
-from eventad.runtime.pipeline import STAGES, ClipResult, OnnxBackend, run_clip
+from eventad.runtime.loops.batch import STAGES, ClipResult, OnnxBackend, run_clip
+from eventad.runtime.model.track_states import check_score_mode
 
 RUN_FORMAT = "eventad-eval"
 RUN_FORMAT_VERSION = 1
@@ -134,13 +134,13 @@ def _options(options: object) -> EvaluateOptions:
 
 
 # --------------------------------------------------------------------------------------------
-# dataset access (eventad.runtime.clip)
+# dataset access (eventad.runtime.io.clip_folders)
 # --------------------------------------------------------------------------------------------
 
 
 def split_paths(dataset_dir: str | Path, split: str) -> list[Path]:
     """Clip folders of one split of a dataset written by `eventad simulate --dataset`."""
-    from eventad.runtime.clip import read_dataset
+    from eventad.runtime.io.clip_folders import read_dataset
 
     splits = read_dataset(dataset_dir)
     if split not in splits:
@@ -158,8 +158,8 @@ def split_paths(dataset_dir: str | Path, split: str) -> list[Path]:
 
 
 def read_clip_path(path: str | Path):
-    """`eventad.runtime.clip.read_clip` (imported lazily)."""
-    from eventad.runtime.clip import read_clip
+    """`eventad.runtime.io.clip_folders.read_clip` (imported lazily)."""
+    from eventad.runtime.io.clip_folders import read_clip
 
     return read_clip(path)
 
@@ -301,7 +301,7 @@ def clip_series(
 
 def _warm_up(backend: OnnxBackend, clip: object, cfg, n_frames: int) -> None:
     """Run the loop's models on the first frames once, untimed (allocations, thread pools)."""
-    from eventad.runtime.preprocess import preprocess_image
+    from eventad.runtime.model.preprocess import preprocess_image
 
     img, a = cfg.image, cfg.anomaly
     times = np.asarray(clip.frame_times_us, dtype=np.int64)  # type: ignore[attr-defined]
@@ -366,7 +366,7 @@ class ClipOutcome:
 @dataclass(frozen=True)
 class ClipEvaluatorSpec:
     """How to build the per-clip function in a process: the bundle (the driver's loaded
-    `Bundle` on the serial engine, a folder path, or `eventad.runtime.engine.FolderBytes`
+    `Bundle` on the serial engine, a folder path, or `eventad.runtime.eval.worker_pool.FolderBytes`
     shipped through Ray's object store), the options and
     the onnxruntime providers (None: the process default)."""
 
@@ -384,7 +384,7 @@ class ClipEvaluator:
     folder path or an in-memory clip ``item``."""
 
     def __init__(self, spec: ClipEvaluatorSpec) -> None:
-        from eventad.runtime.bundle import Bundle, load_bundle
+        from eventad.runtime.model.bundle import Bundle, load_bundle
 
         t0 = time.perf_counter()
         bundle = spec.bundle
@@ -406,7 +406,9 @@ class ClipEvaluator:
         path = Path(item) if isinstance(item, str | Path) else None
         if path is not None:
             clip = read_clip_path(path)
-        elif hasattr(item, "load"):  # a DoTA / ROL video (eventad.runtime.datasets.VideoRef)
+        elif hasattr(
+            item, "load"
+        ):  # a DoTA / ROL video (eventad.runtime.io.dataset_layouts.VideoRef)
             clip = item.load()
         else:
             clip = item
@@ -451,7 +453,7 @@ def clip_items(
     DoTA / ROL `VideoRef`, or an in-memory clip). Ids are the folder / video names
     (``clip<i>`` for clips without a path), made unique by appending ``-<index>``."""
     if clips is None:
-        from eventad.runtime.datasets import split_items
+        from eventad.runtime.io.dataset_layouts import split_items
 
         pairs = split_items(dataset_dir, split)
         names = [n for n, _ in pairs]
@@ -508,14 +510,14 @@ def evaluate_bundle(
     workers, wall_s, clips_failed [{clip, error}], clips_covered [ids] (the clips the metrics
     cover). ``options``: `EvaluateOptions`, or just the metric `EvalOptions` (or a dict of its
     keys). ``progress(i, n, clip_id)`` after each clip. ``clips``: in-memory clips to use
-    instead of reading the split (tests); each needs the `eventad.runtime.clip.Clip`
-    interface. ``engine``: an open `eventad.runtime.engine` engine, or an `EngineOptions`
+    instead of reading the split (tests); each needs the `eventad.runtime.io.clip_folders.Clip`
+    interface. ``engine``: an open `eventad.runtime.eval.worker_pool` engine, or an `EngineOptions`
     (opened and closed here); None = serial. ``dataset_dir``: our dataset folder, or a
-    DoTA / ROL folder (`eventad.runtime.datasets`). A clip that raises is reported in
+    DoTA / ROL folder (`eventad.runtime.io.dataset_layouts`). A clip that raises is reported in
     clips_failed and left out of the metrics; all clips failing is an InputError.
     """
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.engine import EngineOptions, FolderBytes, open_engine
+    from eventad.runtime.eval.worker_pool import EngineOptions, FolderBytes, open_engine
+    from eventad.runtime.model.bundle import load_bundle
 
     if engine is None or isinstance(engine, EngineOptions):
         with open_engine(engine) as eng:
@@ -613,7 +615,7 @@ def evaluate_bundle(
 
 
 def _layout(dataset_dir: str | Path) -> str:
-    from eventad.runtime.datasets import detect_layout
+    from eventad.runtime.io.dataset_layouts import detect_layout
 
     return detect_layout(dataset_dir)
 

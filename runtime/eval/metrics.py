@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 US_PER_S = 1_000_000
 DOTA_EPS = 1e-6  # DoTA's min-max normalisation: (s - min) / (max - min + 1e-6)

@@ -4,7 +4,7 @@
 ``map(spec, items, progress)`` runs ``spec.build()(index, name, payload)`` once per item and
 returns a `MapResult`: the values by item index (sorted, so completion order never shows) and
 the items that failed with their error. The caller merges the values itself, with the same code
-on both engines (`eventad.runtime.evaluate` merges clips into the metrics).
+on both engines (`eventad.runtime.eval.evaluate` merges clips into the metrics).
 
 - ``spec``: a picklable object with ``build() -> worker`` (``worker(index, name, payload) ->
   value``); a worker is built once per process and reused for every item of the spec (the
@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 ENGINES = ("serial", "ray")
 INSTALL_HINT = "pip install 'eventad-deploy[scale]' (or pip install .[scale])"

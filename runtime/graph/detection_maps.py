@@ -1,7 +1,7 @@
 """Detection maps: graph node outputs -> dense maps (DAGr), and decoding into boxes (OpenCV NMS).
 
 Dense maps (DAGr ``SplineConvToDense.to_dense``): a node at whole pixel q = (q_x, q_y) of a pooled
-stage has the float32 position p = q * float32(1/[W, H]) (`eventad.runtime.pooling`); on the
+stage has the float32 position p = q * float32(1/[W, H]) (`eventad.runtime.graph.voxel_pooling`); on the
 (gx, gy) grid of that scale (voxel size s = float32(1/g)) it lands in cell
 ``(trunc(p_x / s_x), trunc(p_y / s_y))`` (float32 quotients). The map is zero where no node
 lands; where several do, the one with the highest node index wins (the published
@@ -20,8 +20,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.pooling import pooled_positions, voxel_size
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph.voxel_pooling import pooled_positions, voxel_size
 
 
 def dense_cells(pos: np.ndarray, grid: tuple[int, int], width: int, height: int) -> np.ndarray:

@@ -22,7 +22,7 @@ searches first and is then pushed into its own pixel's ring of ``min(max_neighbo
 fifo_depth)`` entries (no deeper entry can be selected: at most max_neighbors - 1 come from one
 pixel, newest first). The batch queue's content is reproduced by a per-pixel lower bound
 ``pix_lo[q]`` = index of q's ``fifo_depth``-th newest event of the window (`fifo_cutoff`): an entry
-j of q is visible iff ``j >= pix_lo[q]``. The asynchronous runtime (runtime/incremental_graph.py)
+j of q is visible iff ``j >= pix_lo[q]``. The asynchronous runtime (runtime/incremental/event_graph.py)
 runs the same kernel causally, without ``pix_lo``: it differs only when a pixel receives more
 than ``fifo_depth`` events in the window. `search_insert_t` is the kernel with the time of each
 pixel's newest pushed event kept beside the rings (``ring_t``): a candidate pixel whose newest
@@ -38,8 +38,8 @@ from functools import lru_cache
 import numba
 import numpy as np
 
-from eventad.runtime import threads
-from eventad.runtime.errors import InputError
+from eventad.runtime.core import threads
+from eventad.runtime.core.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class GraphParams:
 
     @classmethod
     def from_config(cls, cfg) -> GraphParams:
-        """From a ModelConfig (eventad.runtime.config)."""
+        """From a ModelConfig (eventad.runtime.core.config)."""
         g = cfg.graph
         return cls(
             cfg.sensor.width,
@@ -260,7 +260,7 @@ def replay_search(
     `T_NONE`; so they are again on return). Before its push, every event with ``want[i]``
     searches exactly as `search_insert` with ``lo = seq0`` (no ``pix_lo``): its row r (r-th
     wanted event) of ``nbr`` gets the seqs found. Gives the asynchronous graph's in-edges of old
-    events over the live window ``seq0..`` (runtime/incremental_graph.py, re-search after
+    events over the live window ``seq0..`` (runtime/incremental/event_graph.py, re-search after
     expiry).
     """
     depth = ring.shape[1]

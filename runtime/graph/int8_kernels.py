@@ -1,4 +1,4 @@
-"""Int8 graph kernels of the int8 layers (runtime/int8.py): destination-row CSR, int32 sums.
+"""Int8 graph kernels of the int8 layers (runtime/graph/int8_layers.py): destination-row CSR, int32 sums.
 
 `conv_rows`, per node i (the LUT conv; with no edges an int8 linear layer, the skip):
 
@@ -38,7 +38,8 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic, models, register_model
 
-from eventad.runtime import kernels, threads
+from eventad.runtime.core import threads
+from eventad.runtime.graph import message_kernels as kernels
 
 LANES = 16  # int32 lanes of one accumulator (a 512-bit vector)
 _V = ir.VectorType(ir.IntType(32), LANES)

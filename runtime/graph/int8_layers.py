@@ -1,6 +1,6 @@
 """Int8 graph layers on CPU: int8 weights and activations, int32 accumulation, dequantise.
 
-Written by `eventad quantize` (docs/quantize.md); dispatched to by `eventad.runtime.gnn` when a
+Written by `eventad quantize` (docs/quantize.md); dispatched to by `eventad.runtime.graph.network` when a
 layer of the manifest's ``graph`` section says ``precision: {part: "int8"}``.
 
 Quantisation (all scales float32):
@@ -11,11 +11,11 @@ Quantisation (all scales float32):
                  channel c, or one scale for the tensor)
 A product x W is computed as ``s_x s_w[c] * sum_k (q_k - z) W_q[k, c]`` with the sum in int32.
 
-Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/gnn.py), int8:
+Spline convolution S(x)_i = x_i R + b + sum_{j -> i} x_j W(e_ji) (runtime/graph/network.py), int8:
 - mode "lut":    root r_i = (q_i - z) R_q and per edge m_e = (q_src - z) LUT_q[row_e], both in
                  int32, summed over the edges into each node in int32 (exact, order-free) and
                  dequantised once per node: out = (float32(r_i) s_x s_R + b) + float32(sum_e m_e)
-                 s_x s_lut (numpy's operation order). One pass of runtime/int8_kernels.py's
+                 s_x s_lut (numpy's operation order). One pass of runtime/graph/int8_kernels.py's
                  destination-row kernel (vpdpbusd on VNNI hosts, else int16 pairs; parallel over
                  row chunks, the same bits for any thread count); the edges in dst order with their
                  LUT rows are computed once per graph and shared by the two convs of a stage.
@@ -28,7 +28,7 @@ The root term is dequantised with its own scales; the bias stays float32. ``x @ 
 Mode "kernel"'s product is int8_kernels.integer_product on VNNI hosts (when (kk + 1) C_out is a
 multiple of 16), else onnxruntime's ``MatMulInteger`` through one tiny model encoded here without
 the ``onnx`` package (the runtime does not depend on it), in the host's integer form
-(runtime/host.py): uint8 x int8 on VNNI and non-x86 hosts, uint8 x uint8 (weights + 128, zero
+(runtime/core/host.py): uint8 x int8 on VNNI and non-x86 hosts, uint8 x uint8 (weights + 128, zero
 point 128) on x86 without VNNI, where onnxruntime's u8 x s8 kernel saturates 16-bit pair sums.
 At first use a probe with extreme codes checks the product is exact; if not, an exact
 float32/float64 BLAS product is used.
@@ -42,10 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime import host, int8_kernels
-from eventad.runtime.kernels import basis_messages, dst_csr
-from eventad.runtime.qdq_cpu import varint
-from eventad.runtime.spline import edge_attributes, spline_basis
+from eventad.runtime.core import host
+from eventad.runtime.graph import int8_kernels
+from eventad.runtime.graph.message_kernels import basis_messages, dst_csr
+from eventad.runtime.graph.spline import edge_attributes, spline_basis
+from eventad.runtime.onnx.qdq_cpu_rewrite import varint
 
 PARTS = ("conv_a", "conv_b", "skip")
 ACT_DTYPES = ("int8", "uint8")
@@ -101,7 +102,7 @@ class ActQuant:
 
     def codes_and_pairs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(`codes` of x [N, C_in], the int16 pairs of codes - code_zero_point as int32
-        [N * ceil(C_in / 2)]) in one pass (runtime/int8_kernels.py `quantize_pairs`)."""
+        [N * ceil(C_in / 2)]) in one pass (runtime/graph/int8_kernels.py `quantize_pairs`)."""
         x = np.ascontiguousarray(x, dtype=np.float32)
         return int8_kernels.quantize_pairs(x, *self._clip_args(), np.int32(self.code_zero_point))
 
@@ -162,7 +163,7 @@ def matmul_integer_model(form: str = "u8s8") -> bytes:
     """ONNX ModelProto bytes: Y int32 [M, N] = MatMulInteger(A uint8 [M, K], B [K, N], a_zp[, b_zp]).
 
     ``form`` "u8s8": B int8, no b zero point (3 inputs); "u8u8": B uint8 with a uint8 scalar
-    input ``b_zero_point`` (runtime/host.py says which form is exact on which host).
+    input ``b_zero_point`` (runtime/core/host.py says which form is exact on which host).
     Field numbers from onnx.proto (ModelProto: ir_version 1, graph 7, opset_import 8;
     GraphProto: node 1, name 2, input 11, output 12; NodeProto: input 1, output 2, name 3,
     op_type 4). Element types: UINT8 2, INT8 3, INT32 6. Opset 13, IR version 7.
@@ -318,13 +319,13 @@ class Int8SplineWeights:
             root_deq = np.broadcast_to(self.root_scale, (c_out,)) * np.float32(self.act.scale)
             object.__setattr__(self, "_fused", np.ascontiguousarray(fused, dtype=np.int8))
             object.__setattr__(self, "_root_deq", root_deq.astype(np.float32))
-            quads = None  # the product by runtime/int8_kernels.py where VNNI and 16 | columns
+            quads = None  # the product by runtime/graph/int8_kernels.py where VNNI and 16 | columns
             if int8_kernels.HAS_VNNI and fused.shape[1] % int8_kernels.LANES == 0:
                 quads = int8_kernels.quad_table(
                     np.zeros((0, c_in, fused.shape[1]), np.int8), fused, self.act.code_zero_point
                 )
             object.__setattr__(self, "_fused_quads", quads)
-        else:  # the LUT and the root in runtime/int8_kernels.py's layout
+        else:  # the LUT and the root in runtime/graph/int8_kernels.py's layout
             object.__setattr__(
                 self, "_packed", _pack(self.table_q, self.root_q, self.act.code_zero_point)
             )
@@ -491,7 +492,7 @@ class Int8Linear:
 
     def __rmatmul__(self, x: np.ndarray) -> np.ndarray:
         """float32(int32 (codes - zp) @ weight_q) * s_x s_w [N, C_out] by the int8 kernel
-        (runtime/int8_kernels.py, a conv with no edges and no bias)."""
+        (runtime/graph/int8_kernels.py, a conv with no edges and no bias)."""
         t, corr = self._packed
         a = self.act.kernel_codes(x, corr is not None)
         n = int(np.shape(x)[0])

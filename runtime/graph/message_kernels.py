@@ -2,7 +2,7 @@
 
 All kernels are destination-row CSR: output row i owns the edges [ptr[i], ptr[i+1]) and sums
 them in edge order, so each row is computed by one thread with one fixed order and the results
-are bitwise identical for any thread count (runtime/threads.py sets the count).
+are bitwise identical for any thread count (runtime/core/threads.py sets the count).
 
 ``csr_messages`` (float32):  out[i] += sum_e feats[src[e]] @ table[widx[e]]   [C_in] @ [C_in, C_out]
 ``basis_messages`` (mode "kernel"):  out[i] += sum_e sum_j weight[e, j] z[src[e] kk + index[e, j]]
@@ -48,7 +48,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from eventad.runtime import threads
+from eventad.runtime.core import threads
 
 # Only flags that change no result for finite inputs: no "reassoc" (reordered sums), no
 # "contract" (a * b + c fused where LLVM chooses, which may differ between the serial and the

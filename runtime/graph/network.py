@@ -5,7 +5,7 @@ Each of the five stages (conv1, layer2..layer5) is a DAGr ``Layer`` with batch n
     out = relu(S_b(h) + x W_skip + b_skip)
 where W(e) comes from the layer's lookup table (mode "lut": one gather + one matrix product per
 edge) or from its 25 folded kernels and the per-offset basis (mode "kernel", used where a dense
-LUT would exceed the bundle's size cap). Both are exact per integer offset (runtime/spline.py).
+LUT would exceed the bundle's size cap). Both are exact per integer offset (runtime/graph/spline.py).
 
 Data flow (DAGr order): the image map of stage l is sampled at stage l-1's output nodes *before*
 pooling and max-pooled with the node features; then (x/W, y/H) is concatenated.
@@ -18,20 +18,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from eventad.runtime import int8
-from eventad.runtime.detection import dense_cells, dense_map
-from eventad.runtime.errors import InputError
-from eventad.runtime.graph import GraphParams, build_event_graph
-from eventad.runtime.kernels import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph import int8_layers as int8
+from eventad.runtime.graph.detection_maps import dense_cells, dense_map
+from eventad.runtime.graph.event_graph import GraphParams, build_event_graph
+from eventad.runtime.graph.message_kernels import (
     basis_messages,
     csr_lut_terms,
     csr_messages,
     dst_csr,
     linear_rows,
 )
-from eventad.runtime.pooling import PoolResult, event_positions, grid_pool, reduce_features
-from eventad.runtime.sampling import sample_nodes
-from eventad.runtime.spline import edge_attributes, spline_basis
+from eventad.runtime.graph.sampling import sample_nodes
+from eventad.runtime.graph.spline import edge_attributes, spline_basis
+from eventad.runtime.graph.voxel_pooling import (
+    PoolResult,
+    event_positions,
+    grid_pool,
+    reduce_features,
+)
 
 STAGES = ("conv1", "layer2", "layer3", "layer4", "layer5")
 
@@ -70,7 +75,7 @@ class DetHead:
     On the stage's output graph (its edges and LUT parameters), node features f [N, C]:
         x = relu(S_stem(f));  c = relu(S_cls_conv(x));  r = relu(S_reg_conv(x))
         y = [S_reg_pred(r) (4), S_obj_pred(r) (1), S_cls_pred(c) (K)]  -> [N, 5 + K]
-    written into the dense map of the scale (`eventad.runtime.detection.dense_map`).
+    written into the dense map of the scale (`eventad.runtime.graph.detection_maps.dense_map`).
     """
 
     stem: SplineWeights
@@ -118,7 +123,7 @@ def build_structure(
     it. ``pool_grids[i]`` is the pooling after stage i (None for the last stage). ``batch``:
     frame index per event (non-decreasing; events time-sorted within a frame; None = one
     window): each frame gets its own event graph and time shift, and the frames are pooled
-    together as DAGr pools a batch (runtime/pooling.py: a frame's t/T = 1 voxel merges with the
+    together as DAGr pools a batch (runtime/graph/voxel_pooling.py: a frame's t/T = 1 voxel merges with the
     next frame's t/T < 1 voxel). ``edges``: stage-0 (src, dst) to use instead of building them.
     """
     n = int(events.shape[0])
@@ -242,9 +247,11 @@ def spline_conv(
 
     ``terms``: `edge_terms` of this graph, shared by the convs of a stage (computed if None).
     out = (x R + b) + sum over node i's in-edges, in dst-sorted (stable) order, by the
-    dst-row kernels of runtime/kernels.py (parallel over rows; same bits for any thread count).
+    dst-row kernels of runtime/graph/message_kernels.py (parallel over rows; same bits for any thread count).
     """
-    if not isinstance(w, SplineWeights):  # int8 layer (runtime/int8.py) computes itself
+    if not isinstance(
+        w, SplineWeights
+    ):  # int8 layer (runtime/graph/int8_layers.py) computes itself
         return w.apply(x, pos, src, dst, width, height)
     n = x.shape[0]
     out = linear_rows(x, w.root, w.bias)
@@ -272,7 +279,7 @@ def spline_conv(
 
 def linear(x: np.ndarray, weight) -> np.ndarray:
     """x @ weight: float32 weights by `kernels.linear_rows` (the same bits for any thread count),
-    an int8 layer (runtime/int8.py ``Int8Linear``) by its own kernel."""
+    an int8 layer (runtime/graph/int8_layers.py ``Int8Linear``) by its own kernel."""
     if isinstance(weight, np.ndarray):
         return linear_rows(x, weight)
     return x @ weight

@@ -20,8 +20,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from eventad.runtime import threads
-from eventad.runtime.errors import InputError
+from eventad.runtime.core import threads
+from eventad.runtime.core.errors import InputError
 
 
 @numba.njit(inline="always")
@@ -170,7 +170,7 @@ def normalised_positions(x: np.ndarray, y: np.ndarray, width: int, height: int) 
     """DAGr's position feature of events at pixels (x, y): float32 (x / W, y / H) [N, 2].
 
     Each quotient is a float32 division (as torch divides the int16 pixel by the int size).
-    Pooled nodes use `eventad.runtime.pooling.pooled_positions` instead (q * float32(1 / W)).
+    Pooled nodes use `eventad.runtime.graph.voxel_pooling.pooled_positions` instead (q * float32(1 / W)).
     """
     return np.stack(
         [

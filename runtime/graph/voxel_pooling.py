@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from eventad.runtime import threads
+from eventad.runtime.core import threads
 
 END = np.float32(0.9999999)  # DAGr's grid_cluster end for x, y and t (float32 0.99999988)
 POS_EPS = np.float32(1e-5)  # added to the mean before flooring onto the pixel grid

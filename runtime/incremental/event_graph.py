@@ -1,6 +1,6 @@
 """The event graph, kept up to date as events arrive and expire (asynchronous runtime).
 
-Same definition and the same kernel as the batch builder (runtime/graph.py `search_insert_t`):
+Same definition and the same kernel as the batch builder (runtime/graph/event_graph.py `search_insert_t`):
 event i gets its self edge, then up to ``max_neighbors - 1`` older events of the window in
 SpiralOut order around its pixel (newest first within a pixel, ``t_i - t_j <= time_gate_us``);
 edges point older -> newer. ``nbr[i]`` holds the sources in visit order.
@@ -19,7 +19,7 @@ live window gives. An event whose list was full (``max_neighbors - 1`` sources) 
 source stopped early: a search of the live window continues the spiral and may add sources
 further out. Those events (all within one time gate after the expiry cut-off) are searched
 again over the live window: the live events from ``lo`` up to the last of them are replayed,
-in order, into empty rings of the same depth (`replay_search` in runtime/graph.py, the same
+in order, into empty rings of the same depth (`replay_search` in runtime/graph/event_graph.py, the same
 search), which is what a causal rebuild of the window does; the persistent rings cannot serve,
 newer events may have pushed the needed entries out. Their old and new lists are reported in
 `GraphDelta` (``researched``, ``old_nbr``): sources may be added to a surviving event.
@@ -42,9 +42,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.graph import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import (
     T_NONE,
     GraphParams,
     check_events,

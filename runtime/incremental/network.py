@@ -10,7 +10,7 @@ State is explicit and per layer (DAGr's asynchronous mode, shared/reference/mode
   be added) and handled like rows that lost edges (rows recomputed, the stage-1 counts of
   their old edges removed and of their new ones added);
 * stages 1..4 live on voxels (dense arrays indexed by DAGr's voxel id vx + nx vy + nx ny vt,
-  runtime/pooling.py; ``alive`` marks non-empty ones, so alive ids in increasing order are the
+  runtime/graph/voxel_pooling.py; ``alive`` marks non-empty ones, so alive ids in increasing order are the
   batch's node order): pooled input ``x``, whole-pixel position ``pos``, ``xin``, ``h``, ``out``,
   the pooled image stamp, and the level's edges (unique voxel pairs; stage 1 keeps a count of
   the stage-0 edges behind each pair).
@@ -42,7 +42,7 @@ what the pending updates changed, against the snapshot taken at the first of the
 rows are computed from scratch, so every read equals the eager runtime bit for bit.
 
 Bookkeeping (CSR construction, voxel-pair counts, max pooling, members by voxel) runs in the
-numba kernels of runtime/incremental_kernels.py.
+numba kernels of runtime/incremental/update_kernels.py.
 
 Image features (policy ``insertion``, DAGr's asynchronous mode): an event samples the fusion
 maps of the latest frame when it is inserted (its *stamp*); a pooled node uses the frame of its
@@ -51,7 +51,7 @@ with one frame in the window this is exactly the batch runtime. Policy ``refresh
 every live event with the new frame (a from-scratch recompute per frame), which is exactly
 ``GraphNetwork.run`` with the latest maps at every instant. docs/async.md discusses both.
 
-Spline convolutions run through one kernel (runtime/kernels.py): per output row, the root
+Spline convolutions run through one kernel (runtime/graph/message_kernels.py): per output row, the root
 product and one C_in x C_out matrix-vector product per in-edge with W(dx, dy) from the LUT (mode
 "lut") or, in mode "kernel", from W(dx, dy) = sum_k B_k W_k computed once per offset and cached.
 
@@ -69,14 +69,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from eventad.runtime import incremental_kernels as _ik
-from eventad.runtime import threads
-from eventad.runtime.errors import InputError
-from eventad.runtime.gnn import GraphNetwork, GraphOutput, GraphState, SplineWeights
-from eventad.runtime.incremental_graph import IncrementalEventGraph
-from eventad.runtime.kernels import csr_messages as _csr_messages
-from eventad.runtime.kernels import linear_rows as _linear_rows
-from eventad.runtime.pooling import (
+from eventad.runtime.core import threads
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph.message_kernels import csr_messages as _csr_messages
+from eventad.runtime.graph.message_kernels import linear_rows as _linear_rows
+from eventad.runtime.graph.network import GraphNetwork, GraphOutput, GraphState, SplineWeights
+from eventad.runtime.graph.sampling import channel_last, normalised_positions, sample_nodes_hwc
+from eventad.runtime.graph.spline import edge_attributes, lut_index, spline_basis
+from eventad.runtime.graph.voxel_pooling import (
     POS_EPS,
     grid_ids,
     pixel_scale,
@@ -85,8 +85,8 @@ from eventad.runtime.pooling import (
     voxel_counts,
     voxel_size,
 )
-from eventad.runtime.sampling import channel_last, normalised_positions, sample_nodes_hwc
-from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+from eventad.runtime.incremental import update_kernels as _ik
+from eventad.runtime.incremental.event_graph import IncrementalEventGraph
 
 FRAME_POLICIES = ("insertion", "refresh")
 NO_FRAME = -1  # stamp of events inserted before any frame: image features are zero
@@ -274,7 +274,7 @@ class _Conv:
         n_msg: int,
         macs: MacCounter,
     ) -> np.ndarray:
-        """S(feats) on the rows of an extended CSR (runtime/incremental_kernels.py: each row's
+        """S(feats) on the rows of an extended CSR (runtime/incremental/update_kernels.py: each row's
         root term first, key ``root_key``, then its ``n_msg`` messages in all); float32
         [R, C_out]."""
         n = ptr_ext.size - 1
@@ -340,7 +340,7 @@ class _PooledLevel:
 
 
 def _voxel(pos_norm: np.ndarray, vt: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
-    """DAGr voxel id (runtime/pooling.py ``grid_ids``) of float32 (x/W, y/H) [N, 2] in t voxel vt.
+    """DAGr voxel id (runtime/graph/voxel_pooling.py ``grid_ids``) of float32 (x/W, y/H) [N, 2] in t voxel vt.
 
     vt = 1 for the window's newest events (t/T = 1.0) and the pooled nodes that hold them, else 0
     (the pooled mean t of a vt = 0 node is < 1; see the module docstring for the one exception).
@@ -477,7 +477,7 @@ class IncrementalGNN:
         # computation of stages 1..4; None when they are up to date
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
         # level-0 edges per voxel pair (src voxel, dst voxel), stored per destination voxel and
-        # source offset (runtime/incremental_kernels.py pair_slots): [m1 x NB] int32
+        # source offset (runtime/incremental/update_kernels.py pair_slots): [m1 x NB] int32
         m1 = self.levels[0].m if self.levels else 0
         self._pair_geom = (m1, 1, 1, 0, 0)
         self._vox_cols = np.zeros((3, 0), np.int64)
@@ -502,7 +502,7 @@ class IncrementalGNN:
                 "maps", "", expected=f"{len(self.net.stages)} fusion maps", got=len(maps)
             )
         self.frame_index += 1
-        # channel-last [h, w, C] (runtime/sampling.py): a node's corner reads are contiguous
+        # channel-last [h, w, C] (runtime/graph/sampling.py): a node's corner reads are contiguous
         self.frames[self.frame_index] = [channel_last(m) for m in maps]
         if self.frame_policy == "refresh" and self.graph.num_live:
             events = self.graph.window_events()

@@ -4,11 +4,11 @@
 convolutions, pooling, exactly as ``GraphNetwork.run``) with one generalisation: every event
 carries the index of the frame whose fusion maps it samples (its stamp), and a pooled node uses
 the frame of its newest member (the maximum stamp of its members). With one stamp for every
-event it is ``GraphNetwork.run`` (tested). The incremental state (runtime/incremental_gnn.py)
+event it is ``GraphNetwork.run`` (tested). The incremental state (runtime/incremental/network.py)
 must equal it after any sequence of micro-batches.
 
 ``batch_macs`` counts the multiply-accumulates of a from-scratch pass with the same
-convention as the incremental counter (runtime/incremental_gnn.py module docstring).
+convention as the incremental counter (runtime/incremental/network.py module docstring).
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.gnn import GraphNetwork, StageGraph, linear, spline_conv
-from eventad.runtime.incremental_gnn import NO_FRAME, IncrementalGNN, MacCounter, UpdateStats
-from eventad.runtime.incremental_graph import IncrementalEventGraph
-from eventad.runtime.pooling import reduce_features
-from eventad.runtime.sampling import sample_nodes
+from eventad.runtime.graph.network import GraphNetwork, StageGraph, linear, spline_conv
+from eventad.runtime.graph.sampling import sample_nodes
+from eventad.runtime.graph.voxel_pooling import reduce_features
+from eventad.runtime.incremental.event_graph import IncrementalEventGraph
+from eventad.runtime.incremental.network import NO_FRAME, IncrementalGNN, MacCounter, UpdateStats
 
 __all__ = [
     "IncrementalEventGraph",

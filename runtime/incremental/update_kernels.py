@@ -1,4 +1,4 @@
-"""Numba kernels of the asynchronous runtime's bookkeeping (runtime/incremental_gnn.py).
+"""Numba kernels of the asynchronous runtime's bookkeeping (runtime/incremental/network.py).
 
 They replace numpy sequences that built temporaries of the size of a micro-batch's edge list
 (concatenate, boolean masks, unique, reduceat) with single passes. Each one computes exactly
@@ -7,7 +7,7 @@ tests/test_incremental_gnn.py checks them against those sequences.
 
 * ``stage0_csr``: the CSR of stage-0 rows with each row's root term first (the conv kernel's
   extended form), then its self edge, then its live in-edges in visit order, with each edge's
-  LUT key ``(clip(dx) + r) (2r + 1) + clip(dy) + r`` (runtime/spline.py ``lut_index``) and the
+  LUT key ``(clip(dx) + r) (2r + 1) + clip(dy) + r`` (runtime/graph/spline.py ``lut_index``) and the
   root's key given by the caller (the LUT's root row, or ROOT_KEY = -1 in kernel mode);
 * ``extend_csr``: the same extended form (root first) of a given CSR edge list;
 * ``pair_keys_range`` / ``pair_keys``: stage-1 voxel-pair keys ``vox[src] m + vox[dst]`` of

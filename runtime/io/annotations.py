@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.jsonfile import read_json
-from eventad.runtime.readers.npz import load_npy
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.jsonfile import read_json
+from eventad.runtime.io.readers.npz import load_npy
 
 BOX_DTYPE = np.dtype(
     [
@@ -344,7 +344,7 @@ def annotation_from_eventad_dir(path: str | Path, **kw: Any) -> ClipAnnotation:
 
     The sensor size is taken from the first image unless ``width``/``height`` are given;
     other keywords go to `annotation_from_dsec_tracks`."""
-    from eventad.runtime.frames import ImageFolderFrames, find_image_folder
+    from eventad.runtime.io.frames import ImageFolderFrames, find_image_folder
 
     path = Path(path)
     frames = ImageFolderFrames(*find_image_folder(path))
@@ -357,7 +357,7 @@ def annotation_from_eventad_dir(path: str | Path, **kw: Any) -> ClipAnnotation:
 # -- simulated clip -----------------------------------------------------------------------------
 def annotation_from_clip_dir(path: str | Path) -> ClipAnnotation:
     """Our simulated clip (docs/data.md): clip.json + tracks.npy (+ images/timestamps.txt)."""
-    from eventad.runtime.frames import read_timestamps
+    from eventad.runtime.io.frames import read_timestamps
 
     path = Path(path)
     meta_path = path / "clip.json"

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.frames import read_timestamps
-from eventad.runtime.jsonfile import read_json
-from eventad.runtime.readers.npz import load_npy, read_npz
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.jsonfile import read_json
+from eventad.runtime.io.frames import read_timestamps
+from eventad.runtime.io.readers.npz import load_npy, read_npz
 
 CLIP_FORMAT = "eventad-clip"
 DATASET_FORMAT = "eventad-dataset"

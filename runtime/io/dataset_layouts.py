@@ -5,7 +5,7 @@
 layout the DoTA release unpacks to); ``"rol"`` when it holds ``annotations/*.npz`` (or
 ``annotations/<split>/*.npz``). `split_items(DIR, split)` lists a split's clips, in the split
 file's order, as (name, item): a clip folder for ours, a `VideoRef` for DoTA / ROL, whose
-``load()`` gives a clip with the interface `eventad.runtime.evaluate` needs.
+``load()`` gives a clip with the interface `eventad.runtime.eval.evaluate` needs.
 
 DoTA (``fps`` 10, annotations at 1280x720)::
 
@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.clip import read_rgb, risky_labels
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.clip_folders import read_rgb, risky_labels
 
 LAYOUTS = ("eventad", "dota", "rol")
 EVENT_SUFFIXES = (".npz", ".h5", ".hdf5", ".npy", ".dat", ".aedat4", ".txt")
@@ -88,7 +88,7 @@ class VideoRef:
     metadata: str | None = None
 
     def load(self) -> AnnotatedClip:
-        from eventad.runtime import annotations as A
+        from eventad.runtime.io import annotations as A
 
         if self.layout == "dota":
             ann = A.annotation_from_dota(self.annotation, self.metadata, video=self.name)
@@ -171,7 +171,7 @@ class AnnotatedClip:
                 expected=f"the v2e events: eventad v2e {self.path} --fps {self.fps:g} --out "
                 f"{root / 'events' / (self.ref.name + '.npz')}",
             )
-        from eventad.runtime.readers import open_events
+        from eventad.runtime.io.readers import open_events
 
         return open_events(self.ref.events, self.width, self.height).read_all()
 
@@ -219,7 +219,7 @@ def split_items(root: str | Path, split: str) -> list[tuple[str, Any]]:
     root = Path(root)
     layout = detect_layout(root)
     if layout == "eventad":
-        from eventad.runtime.evaluate import split_paths
+        from eventad.runtime.eval.evaluate import split_paths
 
         return [(Path(p).name, p) for p in split_paths(root, split)]
     used, split_file = _split_file(root, split, layout)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")

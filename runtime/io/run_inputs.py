@@ -1,7 +1,7 @@
 """Inputs of `eventad run`: a simulated clip folder, or any event file the readers know with
 optional frames (image folder with timestamps, or a video) and boxes (DSEC ``tracks.npy``).
 
-Every source satisfies eventad.runtime.pipeline.ClipSource. Without frames, windows are placed at
+Every source satisfies eventad.runtime.loops.batch.ClipSource. Without frames, windows are placed at
 ``fps`` over the event stream and the CNN sees a mid-grey frame ("events-only" mode); without
 boxes, no object is scored (graph and detection still run).
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 
 @dataclass
@@ -24,7 +24,7 @@ class ArrayClip:
     height: int
     events: np.ndarray
     frame_times_us: np.ndarray
-    frames: object | None = None  # eventad.runtime.frames source with .read(i), or None
+    frames: object | None = None  # eventad.runtime.io.frames source with .read(i), or None
     boxes: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def frame(self, i: int) -> np.ndarray:
@@ -77,7 +77,7 @@ def open_run_input(
     """A ClipSource for `eventad run` (see module docstring)."""
     path = Path(path)
     if path.is_dir() and (path / "clip.json").is_file():
-        from eventad.runtime.clip import read_clip
+        from eventad.runtime.io.clip_folders import read_clip
 
         clip = read_clip(path)
         if (clip.width, clip.height) != (width, height):
@@ -91,12 +91,12 @@ def open_run_input(
         return clip
     if not path.exists():
         raise InputError(path, "no such file or folder")
-    from eventad.runtime.readers import open_events
+    from eventad.runtime.io.readers import open_events
 
     events = open_events(path, width, height).read_all()
     frame_source = None
     if frames is not None:
-        from eventad.runtime.frames import open_frames
+        from eventad.runtime.io.frames import open_frames
 
         frame_source = open_frames(frames, fps=fps)
         if frame_source.timestamps_us is None:  # a video: decoded in order, times from its fps
@@ -111,7 +111,7 @@ def open_run_input(
         )
     box_map: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if boxes is not None:
-        from eventad.runtime.annotations import annotation_from_dsec_tracks
+        from eventad.runtime.io.annotations import annotation_from_dsec_tracks
 
         ann = annotation_from_dsec_tracks(boxes, times, width=width, height=height, fps=fps)
         box_map = {i: ann.boxes_at_frame(i) for i in range(len(times))}

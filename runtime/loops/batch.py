@@ -2,12 +2,12 @@
 
 Per frame i at time t_i:
  1. CNN on the preprocessed frame -> 5 fusion maps + 2 detection maps;
- 2. events of (t_i - window_us, t_i] -> event graph and pooled graphs (runtime/gnn.py);
+ 2. events of (t_i - window_us, t_i] -> event graph and pooled graphs (runtime/graph/network.py);
  3. graph layers (LUT) -> stage-4/5 node features; detection = CNN maps + graph maps;
  4. per tracked box (ids 1..max_objects), an object feature from the stage-5 nodes
-    (runtime/objects.py, EventAD's ``_process_bbox``); zero features are not scored;
+    (runtime/model/object_features.py, EventAD's ``_process_bbox``); zero features are not scored;
  5. one step of the anomaly head over the frame's scored objects (ids ascending); the attended
-    hidden states are carried per track id (runtime/head_state.py, EventAD's ``forward``).
+    hidden states are carried per track id (runtime/model/track_states.py, EventAD's ``forward``).
 Rows (JSONL): one per scored object: ``score`` (``prob`` = softmax(logits)[1] by default, or the
 raw ``logit`` = logits[1] the published evaluation uses), ``prob`` and ``logits`` [2].
 The loop is written once; a backend supplies the three models (onnxruntime here, torch in
@@ -26,19 +26,19 @@ from typing import Protocol
 
 import numpy as np
 
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.detection import decode_detections
-from eventad.runtime.errors import InputError
-from eventad.runtime.gnn import GraphOutput, GraphState
-from eventad.runtime.head_state import (
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph.detection_maps import decode_detections
+from eventad.runtime.graph.network import GraphOutput, GraphState
+from eventad.runtime.model.object_features import frame_objects, node_xy
+from eventad.runtime.model.preprocess import preprocess_image
+from eventad.runtime.model.track_states import (
     PUBLISHED_TEST_BATCH,
     TrackStates,
     check_score_mode,
     score_rows,
 )
-from eventad.runtime.objects import frame_objects, node_xy
-from eventad.runtime.preprocess import preprocess_image
 
 STAGES = ("preprocess", "cnn", "graph", "objects", "head", "total", "period")
 
@@ -63,7 +63,7 @@ class Backend(Protocol):
 
 
 class ClipSource(Protocol):
-    """What the loop reads from a clip (eventad.runtime.clip.Clip satisfies it)."""
+    """What the loop reads from a clip (eventad.runtime.io.clip_folders.Clip satisfies it)."""
 
     width: int
     height: int
@@ -327,9 +327,9 @@ class OnnxBackend:
     """onnxruntime sessions for cnn.onnx and head.onnx, numpy for the graph layers."""
 
     def __init__(self, bundle, threads: int | None = None, providers=None) -> None:
-        """``providers``: runtime/sessions.py spec or ProviderChoice (None: the process default,
+        """``providers``: runtime/onnx/sessions.py spec or ProviderChoice (None: the process default,
         CPU unless ``--providers`` set it); int8 QDQ files get the CPU rewrite there."""
-        from eventad.runtime.sessions import create_session
+        from eventad.runtime.onnx.sessions import create_session
 
         kw = {"threads": threads, "providers": providers}
         self.cnn = create_session(bundle.file("cnn.onnx"), **kw)

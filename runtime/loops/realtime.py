@@ -50,11 +50,11 @@ from typing import Protocol
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.head_state import HeadScores, TrackStates, check_score_mode, score_rows
-from eventad.runtime.incremental_gnn import IncrementalGNN
-from eventad.runtime.objects import frame_objects, node_xy
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.incremental.network import IncrementalGNN
+from eventad.runtime.model.object_features import frame_objects, node_xy
+from eventad.runtime.model.track_states import HeadScores, TrackStates, check_score_mode, score_rows
 
 OVERLOAD_POLICIES = ("drop-oldest", "subsample", "block")
 
@@ -239,8 +239,8 @@ class TrackBook:
 
 class HeadRunner:
     """One anomaly-head step over the scored tracks (a Backend's ``head``), as the batch
-    runtime does it: object features of ids 1..max_objects (runtime/objects.py), zero features
-    skipped, attended states carried per track id (runtime/head_state.py)."""
+    runtime does it: object features of ids 1..max_objects (runtime/model/object_features.py), zero features
+    skipped, attended states carried per track id (runtime/model/track_states.py)."""
 
     def __init__(
         self,
@@ -604,8 +604,8 @@ def detection_delay_ms(
 
 
 def clip_feed(clip, backend, cfg) -> FrameFeed:
-    """A FrameFeed over a ClipSource (runtime/pipeline.py) and a Backend's image model."""
-    from eventad.runtime.preprocess import preprocess_image
+    """A FrameFeed over a ClipSource (runtime/loops/batch.py) and a Backend's image model."""
+    from eventad.runtime.model.preprocess import preprocess_image
 
     img = cfg.image
     return FrameFeed(

@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 
 from eventad import __version__
-from eventad.runtime.atomic import atomic_dir
-from eventad.runtime.config import ModelConfig, config_from_dict
-from eventad.runtime.errors import ChecksumError, InputError
-from eventad.runtime.jsonfile import read_json
+from eventad.runtime.core.atomic import atomic_dir
+from eventad.runtime.core.config import ModelConfig, config_from_dict
+from eventad.runtime.core.errors import ChecksumError, InputError
+from eventad.runtime.core.jsonfile import read_json
 
 FORMAT = "eventad-bundle"
 FORMAT_VERSION = 1
@@ -139,8 +139,8 @@ class Bundle:
         }
 
     def graph_network(self):
-        """The numpy graph branch (eventad.runtime.gnn.GraphNetwork)."""
-        from eventad.runtime.gnn import GraphNetwork
+        """The numpy graph branch (eventad.runtime.graph.network.GraphNetwork)."""
+        from eventad.runtime.graph.network import GraphNetwork
 
         arrays = self.graph_arrays()
         try:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 _EPS = np.float32(1e-6)
 

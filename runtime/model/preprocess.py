@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from eventad.runtime.config import ImageConfig
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import ImageConfig
+from eventad.runtime.core.errors import InputError
 
 INTERPOLATION = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
 CHANNEL_ORDERS = ("bgr", "rgb")

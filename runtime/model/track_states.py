@@ -1,7 +1,7 @@
 """Per-track GRU states and one head step per frame, as EventAD's ``forward`` keeps them.
 
 Published code: models/EventAD.py:178-333 (golden fixture README item 9). Per frame the head
-runs once over the frame's scored objects (`eventad.runtime.objects.FrameObjects`, ids
+runs once over the frame's scored objects (`eventad.runtime.model.object_features.FrameObjects`, ids
 ascending); a track seen before starts from its carried state, a new one from zeros; the head
 returns the *attended* states, which replace the scored tracks' carried states; tracks absent
 from the frame (or skipped for a zero feature) keep theirs.
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.objects import FrameObjects, normalised_boxes
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.model.object_features import FrameObjects, normalised_boxes
 
 SCORE_MODES = ("prob", "logit")
 PUBLISHED_TEST_BATCH = 6  # EventAD config/eventad_config.py:46, utils/test.py

@@ -213,7 +213,7 @@ def rewrite_activation_qdq(
     (`_fold_code_ops`: Clip(q, z', 255), Cast -> float MaxPool -> Cast), all exact.
     ``weights_uint8``: also move every weight (DequantizeLinear of an int8 initializer with an
     int8 zero-point initializer) to uint8, w + 128 with zero point z + 128 (`_rewrite_weights`):
-    the same values, and onnxruntime then runs its U8U8 integer kernels (runtime/host.py says
+    the same values, and onnxruntime then runs its U8U8 integer kernels (runtime/core/host.py says
     on which hosts that is the exact form)."""
     report = RewriteReport()
     if b"QuantizeLinear" not in model:

@@ -9,9 +9,9 @@ the first provider in the session's list that supports it.
 
 CPU QDQ rewrite: when the first provider used is the CPU one, an int8 QDQ file (TensorRT's
 symmetric int8 activations, as `eventad quantize` writes it) is rewritten in memory to uint8
-activations with zero point z + 128 (runtime/qdq_cpu.py: the same grid, dequantized values
+activations with zero point z + 128 (runtime/onnx/qdq_cpu_rewrite.py: the same grid, dequantized values
 identical), which lets onnxruntime's x86/Arm integer kernels run it. On hosts whose u8 x s8
-kernels are not exact (x86-64 without VNNI: runtime/host.py) the weights move to uint8 too
+kernels are not exact (x86-64 without VNNI: runtime/core/host.py) the weights move to uint8 too
 (w + 128, zero point 128), so onnxruntime runs its exact U8U8 kernels; ``integer_form``
 (or ``EVENTAD_INT8_FORM``) forces either form. The file on disk is unchanged.
 ``cpu_qdq_rewrite=False`` (or ``EVENTAD_CPU_QDQ_REWRITE=0``) turns it off.
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 CPU = "CPUExecutionProvider"
 #: short names accepted by ``--providers`` -> onnxruntime execution provider names
@@ -195,8 +195,8 @@ def create_session(
     """
     import onnxruntime as ort
 
-    from eventad.runtime.host import integer_form as choose_form
-    from eventad.runtime.qdq_cpu import rewrite_activation_qdq
+    from eventad.runtime.core.host import integer_form as choose_form
+    from eventad.runtime.onnx.qdq_cpu_rewrite import rewrite_activation_qdq
 
     choice = (
         providers
@@ -209,7 +209,7 @@ def create_session(
     so.log_severity_level = 3
     if threads:
         so.intra_op_num_threads = threads
-    # No spin-waiting between runs: the CNN overlaps the graph kernels (runtime/pipeline.py),
+    # No spin-waiting between runs: the CNN overlaps the graph kernels (runtime/loops/batch.py),
     # and a spinning intra-op pool would keep the cores the numba kernels need.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if not optimize:

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 EPS32 = float(np.finfo(np.float32).eps)
 REFERENCE_FILES = ("cnn", "graph", "objects", "head", "e2e")

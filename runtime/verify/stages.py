@@ -1,4 +1,4 @@
-"""The stages of `eventad verify` (runtime/verify.py): each runs the bundle's runtime path.
+"""The stages of `eventad verify` (runtime/verify/compare.py): each runs the bundle's runtime path.
 
 Reference arrays and their meaning: docs/verify.md (the format of shared/golden/). A stage
 returns None when its reference file is absent.
@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from eventad.runtime.events import EVENT_DTYPE
-from eventad.runtime.verify import (
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.verify.compare import (
     Reference,
     StageResult,
     compare_edge_sets,
@@ -30,7 +30,7 @@ def reference_events(x, y, t, p) -> np.ndarray:
 
 
 def _backend(bundle):
-    from eventad.runtime.pipeline import OnnxBackend
+    from eventad.runtime.loops.batch import OnnxBackend
 
     return OnnxBackend(bundle, threads=1)
 
@@ -39,7 +39,7 @@ def stage_preprocess(bundle, ref: Reference, factor: float) -> StageResult | Non
     """Raw BGR frame -> the CNN input tensor (resize, channel order, scaling)."""
     if "cnn" not in ref.files:
         return None
-    from eventad.runtime.preprocess import preprocess_image
+    from eventad.runtime.model.preprocess import preprocess_image
 
     z = ref.arrays("cnn")
     raw, image_input = need(z, ref.files["cnn"], "image_raw_u8", "image_input")
@@ -134,7 +134,7 @@ STAGES = {
 
 
 def _objects_case(ref: Reference, z, prefix: str, nodes_prefix: str, cfg, factor: float):
-    from eventad.runtime.objects import slot_features
+    from eventad.runtime.model.object_features import slot_features
 
     src = ref.files["objects"]
     node_x, node_pos = need(z, src, f"{nodes_prefix}node_x", f"{nodes_prefix}node_pos")
@@ -174,7 +174,7 @@ def stage_objects(bundle, ref: Reference, factor: float) -> StageResult | None:
 
 
 def _frames_of(bf: np.ndarray, bbox: np.ndarray, bbox_batch: np.ndarray):
-    from eventad.runtime.objects import scored_objects
+    from eventad.runtime.model.object_features import scored_objects
 
     return [
         scored_objects(bf[f, 1], bbox[bbox_batch == f, :4], bbox[bbox_batch == f, 5])
@@ -183,7 +183,7 @@ def _frames_of(bf: np.ndarray, bbox: np.ndarray, bbox_batch: np.ndarray):
 
 
 def _scored(backend, frames, cfg, reset_every):
-    from eventad.runtime.head_state import TrackStates, score_frames
+    from eventad.runtime.model.track_states import TrackStates, score_frames
 
     scores = score_frames(
         backend.head,
@@ -203,7 +203,7 @@ def stage_head(bundle, ref: Reference, factor: float) -> StageResult | None:
     """A sequence of frames' feature slots + boxes -> scored objects and their logits."""
     if "head" not in ref.files:
         return None
-    from eventad.runtime.head_state import PUBLISHED_TEST_BATCH
+    from eventad.runtime.model.track_states import PUBLISHED_TEST_BATCH
 
     z = ref.arrays("head")
     src = ref.files["head"]
@@ -245,7 +245,7 @@ def stage_e2e(bundle, ref: Reference, factor: float) -> StageResult | None:
     frames as one graph batch (`--published-eval`)."""
     if "e2e" not in ref.files:
         return None
-    from eventad.runtime.objects import slot_features
+    from eventad.runtime.model.object_features import slot_features
 
     z = ref.arrays("e2e")
     src = ref.files["e2e"]

@@ -1,5 +1,5 @@
 """Event, frame and annotation readers. Each yields/returns the project's own types:
-events as ``EVENT_DTYPE`` arrays (eventad.runtime.events), errors as ``InputError``.
+events as ``EVENT_DTYPE`` arrays (eventad.runtime.core.events), errors as ``InputError``.
 
 Entry points: `open_events(path, width=None, height=None) -> EventSource` (format detection,
 streamed slices, read_all, info) and `open_writer(path, width, height)` (.h5 DSEC layout or
@@ -7,9 +7,9 @@ streamed slices, read_all, info) and `open_writer(path, width, height)` (.h5 DSE
 describes the formats and layouts.
 """
 
-from eventad.runtime.readers.base import EventSource
-from eventad.runtime.readers.source import FORMATS, detect_format, open_events
-from eventad.runtime.readers.writers import DsecWriter, NpzWriter, open_writer, write_dsec
+from eventad.runtime.io.readers.base import EventSource
+from eventad.runtime.io.readers.source import FORMATS, detect_format, open_events
+from eventad.runtime.io.readers.writers import DsecWriter, NpzWriter, open_writer, write_dsec
 
 __all__ = [
     "FORMATS",

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 # what h5py / libhdf5 raise on unreadable, truncated or corrupt input
 H5_ERRORS = (OSError, KeyError, ValueError, RuntimeError, TypeError, IndexError, AttributeError)

@@ -1,6 +1,6 @@
 """Streamed summary statistics of an event stream (private helper of `EventSource.info`).
 
-The rate definitions are those of ``eventad.runtime.stream_stats`` (the tests check that the
+The rate definitions are those of ``eventad.runtime.capacity.stream_rates`` (the tests check that the
 two agree); this helper differs in memory: it keeps one count per *non-empty* window, so a
 stream with huge time gaps (a corrupt or concatenated file) costs O(events), not O(span / W).
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError, require_module
-from eventad.runtime.readers.base import EventSource, pack_columns, resolve_size
+from eventad.runtime.core.errors import InputError, require_module
+from eventad.runtime.io.readers.base import EventSource, pack_columns, resolve_size
 
 EXTRA = "aedat4"
 MAGIC = b"#!AER-DAT4.0\r\n"

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
 
 DEFAULT_CHUNK_EVENTS = 1 << 19  # 524288 events = 6.5 MiB decoded
 # read_all preallocates the output from the header's count only up to this size, so a header
@@ -387,8 +387,8 @@ class EventSource:
         return out[:n]
 
     def info(self, window_us: int = 10_000) -> dict[str, Any]:
-        """Streamed statistics (see `eventad.runtime.readers._stats`) plus format and path."""
-        from eventad.runtime.readers._stats import EventStats
+        """Streamed statistics (see `eventad.runtime.io.readers._stats`) plus format and path."""
+        from eventad.runtime.io.readers._stats import EventStats
 
         stats = EventStats(window_us)
         for ev in self.chunks():

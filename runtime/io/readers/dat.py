@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.readers.base import EventSource, bisect_time, pack_columns, resolve_size
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.readers.base import EventSource, bisect_time, pack_columns, resolve_size
 
 RAW_DTYPE = np.dtype([("t", "<u4"), ("v", "<u4")])
 MAX_HEADER_BYTES = 1 << 20

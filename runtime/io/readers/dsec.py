@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.readers._h5 import filter_names, h5_errors, open_h5, size_attrs
-from eventad.runtime.readers.base import EventSource, bisect_time, pack_columns, resolve_size
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.readers._h5 import filter_names, h5_errors, open_h5, size_attrs
+from eventad.runtime.io.readers.base import EventSource, bisect_time, pack_columns, resolve_size
 
 FOLDER_CANDIDATES = (
     "events/left/events_2x.h5",

@@ -23,9 +23,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE, polarity_to_signed, validate_events
-from eventad.runtime.readers.base import EventSource, resolve_size
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE, polarity_to_signed, validate_events
+from eventad.runtime.io.readers.base import EventSource, resolve_size
 
 REQUIRED_FIELDS = ("x", "y", "t", "p")
 SIZE_KEY = "sensor_size"
@@ -358,7 +358,7 @@ def write_npz(
     """Write events (EVENT_DTYPE) to ``path`` as ``.npz`` with one array ``events``, atomically.
 
     With ``width`` and ``height`` the sensor size is stored too (array ``sensor_size``)."""
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     if events.dtype != EVENT_DTYPE:
         raise InputError(path, "", field="events", expected=str(EVENT_DTYPE), got=events.dtype)

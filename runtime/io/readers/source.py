@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.readers.base import SIZE_OPTIONAL, EventSource
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.readers.base import SIZE_OPTIONAL, EventSource
 
 FORMATS = ("dsec", "v2e-h5", "v2e-txt", "dat", "aedat4", "npz")
 _SUFFIX = {
@@ -38,7 +38,7 @@ _MAGIC = (
 def _h5_kind(path: Path) -> str:
     import h5py
 
-    from eventad.runtime.readers._h5 import h5_errors, open_h5
+    from eventad.runtime.io.readers._h5 import h5_errors, open_h5
 
     with open_h5(path) as f, h5_errors(path):
         obj = f.get("events")
@@ -73,7 +73,7 @@ def detect_format(path: str | Path) -> tuple[str, Path, tuple[int, int] | None]:
         clip = path / "clip.json"
         if (path / "events.npz").is_file():
             return "npz", path / "events.npz", _clip_size(clip) if clip.is_file() else None
-        from eventad.runtime.readers.dsec import find_dsec_file
+        from eventad.runtime.io.readers.dsec import find_dsec_file
 
         return "dsec", find_dsec_file(path), None
     if not path.is_file():
@@ -160,25 +160,25 @@ def open_events(
 
 def _source_class(fmt: str) -> type[EventSource]:
     if fmt == "dsec":
-        from eventad.runtime.readers.dsec import DsecSource
+        from eventad.runtime.io.readers.dsec import DsecSource
 
         return DsecSource
     if fmt == "v2e-h5":
-        from eventad.runtime.readers.v2e import V2eH5Source
+        from eventad.runtime.io.readers.v2e import V2eH5Source
 
         return V2eH5Source
     if fmt == "v2e-txt":
-        from eventad.runtime.readers.v2e import V2eTextSource
+        from eventad.runtime.io.readers.v2e import V2eTextSource
 
         return V2eTextSource
     if fmt == "dat":
-        from eventad.runtime.readers.dat import DatSource
+        from eventad.runtime.io.readers.dat import DatSource
 
         return DatSource
     if fmt == "aedat4":
-        from eventad.runtime.readers.aedat4 import Aedat4Source
+        from eventad.runtime.io.readers.aedat4 import Aedat4Source
 
         return Aedat4Source
-    from eventad.runtime.readers.npz import NpzSource
+    from eventad.runtime.io.readers.npz import NpzSource
 
     return NpzSource

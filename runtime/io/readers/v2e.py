@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eventad.runtime.errors import InputError
-from eventad.runtime.readers._h5 import h5_errors, open_h5, size_attrs
-from eventad.runtime.readers.base import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.readers._h5 import h5_errors, open_h5, size_attrs
+from eventad.runtime.io.readers.base import (
     U2_MAX,
     EventSource,
     bisect_time,

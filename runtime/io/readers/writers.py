@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import EVENT_DTYPE
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import EVENT_DTYPE
 
 H5_CHUNK_ROWS = 1 << 18
 MS_CHUNK_ROWS = 1 << 16
