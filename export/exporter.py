@@ -26,8 +26,8 @@ import torch
 from eventad.export.bake import bake_graph
 from eventad.export.checkpoint import Checkpoint, load_into
 from eventad.export.model import EventADModel, TorchBackend, build_model, detection_map_sizes
-from eventad.export.onnx_export import ParityError, export_cnn, export_head, smooth_frame
-from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityReport, double_model
+from eventad.export.onnx_export import export_cnn, export_head, smooth_frame
+from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError, ParityReport, double_model
 from eventad.runtime.core.config import ModelConfig
 from eventad.runtime.core.events import EVENT_DTYPE
 from eventad.runtime.graph.network import GraphNetwork

@@ -53,19 +53,16 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError
 from eventad.runtime.core.atomic import atomic_path
 from eventad.runtime.core.config import ModelConfig
-from eventad.runtime.core.errors import EventADError, InputError
+from eventad.runtime.core.errors import InputError
 from eventad.runtime.model.preprocess import preprocess_image
 
 OPSET = 18
 METHODS = ("auto", "dynamo", "legacy")
 MAC_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
 EXAMPLE_OBJECTS = 3  # export-time N: dynamo specialises sizes 0 and 1, so not 1
-
-
-class ParityError(EventADError):
-    """An exported model does not reproduce the PyTorch module within tolerance."""
 
 
 def smooth_frame(cfg: ModelConfig, seed: int = 0) -> Tensor:
@@ -453,8 +450,6 @@ def _export_checked(
                         seq_err = extra_check(run_onnx, run_torch)
                         worst = max(worst, seq_err)
                     if atol is None:  # the export gate's rule per output (export/parity.py)
-                        from eventad.export.parity import PARITY_ATOL, PARITY_RTOL
-
                         bounds = {k: PARITY_ATOL + PARITY_RTOL * v for k, v in scale.items()}
                         ok = all(errors[k] <= bounds[k] for k in errors) and (
                             seq_err is None or seq_err <= max(bounds.values())

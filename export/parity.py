@@ -32,11 +32,15 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from eventad.export.onnx_export import ParityError
+from eventad.runtime.core.errors import EventADError
 
 EPS32 = float(np.finfo(np.float32).eps)
 PARITY_RTOL = 1024 * EPS32
 PARITY_ATOL = 8 * EPS32
+
+
+class ParityError(EventADError):
+    """An exported model does not reproduce the PyTorch module within tolerance."""
 
 
 @dataclass

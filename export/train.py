@@ -47,10 +47,11 @@ from eventad.export.model import EventADModel, build_model
 from eventad.runtime.core.atomic import atomic_path
 from eventad.runtime.core.config import ModelConfig, config_from_dict
 from eventad.runtime.core.errors import InputError
-from eventad.runtime.eval.evaluate import clip_labels, clip_name, read_clip_path, split_paths
+from eventad.runtime.eval.evaluate import clip_labels, clip_name, read_clip_path
 from eventad.runtime.eval.metrics import average_precision, roc_auc
 from eventad.runtime.graph.event_graph import GraphParams
 from eventad.runtime.graph.network import build_structure
+from eventad.runtime.io.clip_folders import split_paths
 from eventad.runtime.model.object_features import node_xy, normalised_boxes, object_feature_weights
 from eventad.runtime.model.preprocess import preprocess_image
 

@@ -285,8 +285,7 @@ def test_config_override_disagreements_per_key(paper_model, tmp_path):
 
 
 def test_parity_gate_rule_and_failure_message():
-    from eventad.export.onnx_export import ParityError
-    from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityReport
+    from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError, ParityReport
 
     eps = float(np.finfo(np.float32).eps)
     assert 1024 * eps == PARITY_RTOL and 8 * eps == PARITY_ATOL

@@ -18,11 +18,11 @@ from eventad.runtime.eval.evaluate import (
     clip_scores,
     evaluate_bundle,
     read_run,
-    split_paths,
     summary_of,
     write_run,
 )
 from eventad.runtime.eval.metrics import EvalOptions
+from eventad.runtime.io.clip_folders import split_paths
 from eventad.runtime.loops.batch import OnnxBackend, run_clip
 from eventad.runtime.model.bundle import load_bundle
 from tests.conftest import synthetic_clip

@@ -68,6 +68,27 @@ def test_thread_setting():
         threads.graph_threads(-1)
 
 
+def test_count_listeners_and_the_int8_product_follow_the_setting():
+    """core/threads.py imports no room above it: graph/int8_layers.py registers its integer
+    product's threads as a listener; a listener registered while a count is set gets it at once,
+    and every later change (None when the setting is unset again) reaches it."""
+    seen: list[int | None] = []
+    old = threads._THREADS
+    threads._THREADS = None
+    try:
+        with threads.use_threads(1):
+            assert int8._ENGINE_THREADS == 1  # the listener int8 registered at import
+            threads.on_count_change(seen.append)
+            assert seen == [1]
+        assert seen == [1, None] and int8._ENGINE_THREADS is None
+        threads.graph_threads(threads.max_threads())
+        assert seen[-1] == threads.max_threads() == int8._ENGINE_THREADS
+    finally:
+        threads._LISTENERS.remove(seen.append)
+        threads._THREADS = old
+        int8.set_integer_matmul_threads(old)
+
+
 @pytest.mark.parametrize("c_in,c_out", [(19, 16), (16, 16), (33, 32), (82, 64), (32, 1)])
 def test_csr_messages_same_bits_and_exact(c_in, c_out):
     rng = np.random.default_rng(c_in * 100 + c_out)

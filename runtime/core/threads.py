@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import numba
@@ -29,6 +29,9 @@ import numba
 _LOCK = threading.Lock()
 _THREADS: int | None = None  # None: not set yet (all cores at first use)
 _BLAS_FIRST = None  # the first threadpool_limits object: it restores the libraries' defaults
+# called with the new count (None: unset again) when it changes; graph/int8_layers.py registers
+# the threads of its integer product here (core imports no room above it)
+_LISTENERS: list[Callable[[int | None], None]] = []
 
 
 def _set_blas_threads(n: int | None) -> None:
@@ -51,6 +54,22 @@ def max_threads() -> int:
     return max(1, min(os.cpu_count() or 1, int(numba.config.NUMBA_NUM_THREADS)))
 
 
+def on_count_change(listener: Callable[[int | None], None]) -> None:
+    """Call ``listener(count)`` whenever the process-wide count changes (``None``: unset again).
+
+    When a count is already set, ``listener`` is called with it at once, so a module imported
+    after `graph_threads` starts in step (graph/int8_layers.py: its integer product's threads).
+    """
+    _LISTENERS.append(listener)
+    if _THREADS is not None:
+        listener(_THREADS)
+
+
+def _notify(count: int | None) -> None:
+    for listener in _LISTENERS:
+        listener(count)
+
+
 def graph_threads(n: int | None = None) -> int:
     """Set the graph kernels' thread count (None or 0: all cores); returns the count in effect.
 
@@ -66,11 +85,7 @@ def graph_threads(n: int | None = None) -> int:
         changed = count != _THREADS
         _THREADS = count
     if changed:
-        from eventad.runtime.graph import (
-            int8_layers as int8,  # lazy: int8 imports the kernels, which import this
-        )
-
-        int8.set_integer_matmul_threads(count)
+        _notify(count)
         _set_blas_threads(count)
     numba.set_num_threads(count)
     return count
@@ -105,11 +120,9 @@ def use_threads(n: int | None) -> Iterator[int]:
         yield graph_threads(n)
     finally:
         if old is None:
-            from eventad.runtime.graph import int8_layers as int8
-
             with _LOCK:
                 _THREADS = None
-            int8.set_integer_matmul_threads(None)
+            _notify(None)
             _set_blas_threads(None)
             numba.set_num_threads(old_numba)
         else:

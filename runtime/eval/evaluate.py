@@ -138,25 +138,6 @@ def _options(options: object) -> EvaluateOptions:
 # --------------------------------------------------------------------------------------------
 
 
-def split_paths(dataset_dir: str | Path, split: str) -> list[Path]:
-    """Clip folders of one split of a dataset written by `eventad simulate --dataset`."""
-    from eventad.runtime.io.clip_folders import read_dataset
-
-    splits = read_dataset(dataset_dir)
-    if split not in splits:
-        raise InputError(
-            dataset_dir,
-            "no such split",
-            field="split",
-            expected=" or ".join(sorted(splits)) or "a split",
-            got=repr(split),
-        )
-    paths = [Path(p) for p in splits[split]]
-    if not paths:
-        raise InputError(dataset_dir, f"split {split!r} has no clips", field="split")
-    return paths
-
-
 def read_clip_path(path: str | Path):
     """`eventad.runtime.io.clip_folders.read_clip` (imported lazily)."""
     from eventad.runtime.io.clip_folders import read_clip

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from eventad.runtime.core import host
+from eventad.runtime.core import threads as thread_setting
 from eventad.runtime.graph import int8_kernels
 from eventad.runtime.graph.message_kernels import basis_messages, dst_csr
 from eventad.runtime.graph.spline import edge_attributes, spline_basis
@@ -283,6 +284,9 @@ def set_integer_matmul_threads(threads: int | None) -> None:
     global _ENGINE, _ENGINE_THREADS
     with _ENGINE_LOCK:
         _ENGINE_THREADS, _ENGINE = threads, None
+
+
+thread_setting.on_count_change(set_integer_matmul_threads)  # follows the graph kernels' count
 
 
 # --------------------------------------------------------------------------------------------

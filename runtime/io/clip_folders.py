@@ -313,6 +313,23 @@ def read_dataset(path: str | Path) -> dict[str, list[Path]]:
     return out
 
 
+def split_paths(dataset_dir: str | Path, split: str) -> list[Path]:
+    """Clip folders of one split of a dataset written by `eventad simulate --dataset`."""
+    splits = read_dataset(dataset_dir)
+    if split not in splits:
+        raise InputError(
+            dataset_dir,
+            "no such split",
+            field="split",
+            expected=" or ".join(sorted(splits)) or "a split",
+            got=repr(split),
+        )
+    paths = [Path(p) for p in splits[split]]
+    if not paths:
+        raise InputError(dataset_dir, f"split {split!r} has no clips", field="split")
+    return paths
+
+
 def read_rgb(path: str | Path, width: int, height: int) -> np.ndarray:
     """An image file as RGB uint8 [height, width, 3]; InputError if unreadable or another size."""
     import cv2

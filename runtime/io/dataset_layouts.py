@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from eventad.runtime.core.errors import InputError
-from eventad.runtime.io.clip_folders import read_rgb, risky_labels
+from eventad.runtime.io.clip_folders import read_rgb, risky_labels, split_paths
 
 LAYOUTS = ("eventad", "dota", "rol")
 EVENT_SUFFIXES = (".npz", ".h5", ".hdf5", ".npy", ".dat", ".aedat4", ".txt")
@@ -219,8 +219,6 @@ def split_items(root: str | Path, split: str) -> list[tuple[str, Any]]:
     root = Path(root)
     layout = detect_layout(root)
     if layout == "eventad":
-        from eventad.runtime.eval.evaluate import split_paths
-
         return [(Path(p).name, p) for p in split_paths(root, split)]
     used, split_file = _split_file(root, split, layout)
     ann_dir = root / "annotations"
