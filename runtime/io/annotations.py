@@ -16,9 +16,6 @@ Arrays are loaded with ``allow_pickle=False``; every failure is an InputError.
 
 from __future__ import annotations
 
-import tokenize
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +24,7 @@ import numpy as np
 
 from eventad.runtime.core.errors import InputError
 from eventad.runtime.core.jsonfile import read_json
-from eventad.runtime.io.readers.npz import load_npy
+from eventad.runtime.io.readers.npz import LOAD_ERRORS, load_npy
 
 BOX_DTYPE = np.dtype(
     [
@@ -57,22 +54,6 @@ DOTA_CATEGORIES = (
     "traffic light",
     "traffic sign",
     "other",
-)
-_LOAD_ERRORS = (
-    ValueError,
-    OSError,
-    EOFError,
-    zipfile.BadZipFile,
-    zlib.error,
-    KeyError,
-    NotImplementedError,
-    RuntimeError,
-    UnicodeDecodeError,
-    SyntaxError,
-    TypeError,
-    tokenize.TokenError,
-    MemoryError,
-    OverflowError,
 )
 
 
@@ -447,7 +428,7 @@ def annotation_from_rol(
             risky_arr = z[rkey] if rkey else None
     except InputError:
         raise
-    except _LOAD_ERRORS as exc:
+    except LOAD_ERRORS as exc:
         raise InputError(path, f"not a readable .npz file ({exc})") from None
     if det.ndim != 3 or det.shape[2] != 6 or det.dtype.kind not in "fiu":
         raise InputError(
