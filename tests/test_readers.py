@@ -16,10 +16,8 @@ from eventad.cli import main
 from eventad.runtime.core.errors import InputError
 from eventad.runtime.core.events import EVENT_DTYPE
 from eventad.runtime.io.readers import open_events, open_writer, write_dsec
-from eventad.runtime.io.readers.dat import read_dat
-from eventad.runtime.io.readers.dsec import iter_dsec, read_dsec
-from eventad.runtime.io.readers.npz import iter_npz, read_npz, write_npz
-from eventad.runtime.io.readers.v2e import read_v2e_h5, read_v2e_txt
+from eventad.runtime.io.readers.npz import read_npz, write_npz
+from eventad.runtime.io.readers.source import SOURCES, iter_events, read_events, source_class
 
 W, H = 64, 48
 
@@ -127,7 +125,7 @@ def dv_aedat4(path: Path, x, y, t, p, size=(W, H)) -> Path:
 def test_dsec_by_hand(tmp_path, t_dtype):
     x, y, t, p = make_columns(5000, seed=1, t0=7_000_000)
     f = hand_dsec(tmp_path / "events.h5", x, y, t, p, t_offset=6_999_000, t_dtype=t_dtype)
-    got = read_dsec(f, W, H)
+    got = read_events(f, "dsec", W, H)
     assert got.dtype == EVENT_DTYPE
     np.testing.assert_array_equal(got, expected_events(x, y, t, p))
     src = open_events(f, W, H)
@@ -161,14 +159,14 @@ def test_clip_folder_size_from_clip_json(tmp_path):
 def test_v2e_h5_by_hand(tmp_path):
     x, y, t, p = make_columns(2500, seed=4)
     f = hand_v2e_h5(tmp_path / "v2e.h5", x, y, t, p)
-    np.testing.assert_array_equal(read_v2e_h5(f, W, H), expected_events(x, y, t, p))
+    np.testing.assert_array_equal(read_events(f, "v2e-h5", W, H), expected_events(x, y, t, p))
     assert open_events(f, W, H).format == "v2e-h5"
 
 
 def test_v2e_text_by_hand(tmp_path):
     x, y, t, p = make_columns(2000, seed=5, t0=123)
     f = hand_v2e_txt(tmp_path / "v2e-dvs-events.txt", x, y, t, p)
-    np.testing.assert_array_equal(read_v2e_txt(f, W, H), expected_events(x, y, t, p))
+    np.testing.assert_array_equal(read_events(f, "v2e-txt", W, H), expected_events(x, y, t, p))
     # tiny blocks: lines split across reads, same result
     src = open_events(f, W, H, chunk_events=10)
     src.block_bytes = 97
@@ -183,7 +181,7 @@ def test_dat_by_struct(tmp_path, geometry):
     assert (src.width, src.height) == (W, H) and src.count == 1500
     assert src.metadata["event_type"] == 0x0C
     np.testing.assert_array_equal(src.read_all(), expected_events(x, y, t, p))
-    np.testing.assert_array_equal(read_dat(f), expected_events(x, y, t, p))
+    np.testing.assert_array_equal(read_events(f, "dat"), expected_events(x, y, t, p))
 
 
 def test_dat_large_coordinates_and_missing_size(tmp_path):
@@ -193,7 +191,7 @@ def test_dat_large_coordinates_and_missing_size(tmp_path):
     f = hand_dat(tmp_path / "a.dat", x, y, t, p, size=None)
     with pytest.raises(InputError, match="--width"):
         open_events(f)
-    np.testing.assert_array_equal(read_dat(f, 16384, 16384), expected_events(x, y, t, p))
+    np.testing.assert_array_equal(read_events(f, "dat", 16384, 16384), expected_events(x, y, t, p))
 
 
 def test_aedat4_written_by_dv_processing(tmp_path):
@@ -218,7 +216,7 @@ def test_npz_variants(tmp_path):
         src = open_events(tmp_path / name, W, H, chunk_events=100)
         np.testing.assert_array_equal(src.read_all(), ev)
         np.testing.assert_array_equal(
-            np.concatenate(list(iter_npz(tmp_path / name, W, H, count=77))), ev
+            np.concatenate(list(iter_events(tmp_path / name, "npz", W, H, count=77))), ev
         )
         np.testing.assert_array_equal(read_npz(tmp_path / name, W, H), ev)
     data = (tmp_path / "a.npy").read_bytes()
@@ -423,4 +421,17 @@ def test_cli_info_and_convert(tmp_path, capsys):
 def test_iter_functions_are_lazy_but_check_headers_early(tmp_path):
     (tmp_path / "bad.h5").write_bytes(b"not hdf5 at all")
     with pytest.raises(InputError):
-        iter_dsec(tmp_path / "bad.h5", W, H)
+        iter_events(tmp_path / "bad.h5", "dsec", W, H)
+
+
+def test_one_registry_of_formats():
+    """FORMATS is the registry's keys; each maps to its reader class, imported on first use."""
+    from eventad.runtime.io.readers import FORMATS
+    from eventad.runtime.io.readers.dat import DatSource
+    from eventad.runtime.io.readers.v2e import V2eTextSource
+
+    assert FORMATS == tuple(SOURCES) == ("dsec", "v2e-h5", "v2e-txt", "dat", "aedat4", "npz")
+    assert source_class("dat") is DatSource and source_class("v2e-txt") is V2eTextSource
+    for fmt in FORMATS:
+        cls = source_class(fmt)
+        assert cls.__name__ == SOURCES[fmt][1] and callable(cls.slices)

@@ -181,29 +181,3 @@ class Aedat4Source(EventSource):
     def _pack(self, parts: list[np.ndarray], index: int) -> np.ndarray:
         ev = parts[0] if len(parts) == 1 else np.concatenate(parts)
         return pack_columns(self.path, ev["x"], ev["y"], ev["t"], ev["on"], first_index=index)
-
-
-def open_aedat4(
-    path: str | Path, width: int | None = None, height: int | None = None, **kw
-) -> Aedat4Source:
-    """An `Aedat4Source` (needs the ``aedat`` package)."""
-    return Aedat4Source(path, width, height, **kw)
-
-
-def read_aedat4(
-    path: str | Path, width: int | None = None, height: int | None = None
-) -> np.ndarray:
-    """All events of the first event stream of an AEDAT4 file as one EVENT_DTYPE array."""
-    return Aedat4Source(path, width, height).read_all()
-
-
-def iter_aedat4(
-    path: str | Path,
-    width: int | None = None,
-    height: int | None = None,
-    *,
-    duration_us: int | None = None,
-    count: int | None = None,
-) -> Iterator[np.ndarray]:
-    """Stream an AEDAT4 file as EVENT_DTYPE slices."""
-    return Aedat4Source(path, width, height).slices(duration_us, count)

@@ -172,27 +172,3 @@ class DatSource(EventSource):
                 return bisect_time(self.count or 0, t_at, t_us)
         except OSError as exc:
             raise InputError(self.path, f"cannot read ({exc})") from None
-
-
-def open_dat(
-    path: str | Path, width: int | None = None, height: int | None = None, **kw
-) -> DatSource:
-    """A `DatSource`."""
-    return DatSource(path, width, height, **kw)
-
-
-def read_dat(path: str | Path, width: int | None = None, height: int | None = None) -> np.ndarray:
-    """All events of a Prophesee .dat file as one EVENT_DTYPE array."""
-    return DatSource(path, width, height).read_all()
-
-
-def iter_dat(
-    path: str | Path,
-    width: int | None = None,
-    height: int | None = None,
-    *,
-    duration_us: int | None = None,
-    count: int | None = None,
-) -> Iterator[np.ndarray]:
-    """Stream a Prophesee .dat file as EVENT_DTYPE slices."""
-    return DatSource(path, width, height).slices(duration_us, count)

@@ -182,27 +182,3 @@ class DsecSource(EventSource):
                 if 0 <= idx <= n and (idx == 0 or t_at(idx - 1) < rel):
                     return idx
             return bisect_time(n, t_at, rel)
-
-
-def open_dsec(
-    path: str | Path, width: int | None = None, height: int | None = None, **kw
-) -> DsecSource:
-    """A `DsecSource` for a DSEC ``events.h5`` or an EventAD/DSEC sequence folder."""
-    return DsecSource(path, width, height, **kw)
-
-
-def read_dsec(path: str | Path, width: int | None = None, height: int | None = None) -> np.ndarray:
-    """All events of a DSEC file/folder as one EVENT_DTYPE array (absolute t = t + t_offset)."""
-    return DsecSource(path, width, height).read_all()
-
-
-def iter_dsec(
-    path: str | Path,
-    width: int | None = None,
-    height: int | None = None,
-    *,
-    duration_us: int | None = None,
-    count: int | None = None,
-) -> Iterator[np.ndarray]:
-    """Stream a DSEC file/folder as EVENT_DTYPE slices (see `EventSource.slices`)."""
-    return DsecSource(path, width, height).slices(duration_us, count)

@@ -333,25 +333,6 @@ class NpzSource(EventSource):
                 index += k
 
 
-def open_npz(
-    path: str | Path, width: int | None = None, height: int | None = None, **kw
-) -> NpzSource:
-    """An `NpzSource` for a ``.npy``/``.npz`` events file."""
-    return NpzSource(path, width, height, **kw)
-
-
-def iter_npz(
-    path: str | Path,
-    width: int | None = None,
-    height: int | None = None,
-    *,
-    duration_us: int | None = None,
-    count: int | None = None,
-) -> Iterator[np.ndarray]:
-    """Stream a ``.npy``/``.npz`` events file as EVENT_DTYPE slices."""
-    return NpzSource(path, width, height).slices(duration_us, count)
-
-
 def write_npz(
     path: str | Path, events: np.ndarray, *, width: int | None = None, height: int | None = None
 ) -> None:

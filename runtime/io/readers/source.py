@@ -9,13 +9,27 @@ clip.json) or an EventAD/DSEC sequence (``events/left/events_2x.h5`` etc.).
 
 from __future__ import annotations
 
+import importlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
+
+import numpy as np
 
 from eventad.runtime.core.errors import InputError
 from eventad.runtime.io.readers.base import SIZE_OPTIONAL, EventSource
 
-FORMATS = ("dsec", "v2e-h5", "v2e-txt", "dat", "aedat4", "npz")
+# The one table of event-file formats: format -> (module, its EventSource class), imported on
+# first use (a reader's optional dependency, e.g. aedat, is only needed for its own format).
+SOURCES: dict[str, tuple[str, str]] = {
+    "dsec": ("eventad.runtime.io.readers.dsec", "DsecSource"),
+    "v2e-h5": ("eventad.runtime.io.readers.v2e", "V2eH5Source"),
+    "v2e-txt": ("eventad.runtime.io.readers.v2e", "V2eTextSource"),
+    "dat": ("eventad.runtime.io.readers.dat", "DatSource"),
+    "aedat4": ("eventad.runtime.io.readers.aedat4", "Aedat4Source"),
+    "npz": ("eventad.runtime.io.readers.npz", "NpzSource"),
+}
+FORMATS = tuple(SOURCES)
 _SUFFIX = {
     ".dat": "dat",
     ".txt": "v2e-txt",
@@ -154,31 +168,31 @@ def open_events(
         width, height = folder_size
     elif size_optional and width is None and height is None:
         width = height = SIZE_OPTIONAL
-    cls = _source_class(fmt)
+    cls = source_class(fmt)
     return cls(file, width, height, chunk_events=chunk_events)
 
 
-def _source_class(fmt: str) -> type[EventSource]:
-    if fmt == "dsec":
-        from eventad.runtime.io.readers.dsec import DsecSource
+def source_class(fmt: str) -> type[EventSource]:
+    """The `EventSource` class of a format of `SOURCES` (anything else: the npz reader's)."""
+    module, name = SOURCES.get(fmt, SOURCES["npz"])
+    return getattr(importlib.import_module(module), name)
 
-        return DsecSource
-    if fmt == "v2e-h5":
-        from eventad.runtime.io.readers.v2e import V2eH5Source
 
-        return V2eH5Source
-    if fmt == "v2e-txt":
-        from eventad.runtime.io.readers.v2e import V2eTextSource
+def read_events(
+    path: str | Path, format: str, width: int | None = None, height: int | None = None
+) -> np.ndarray:
+    """All events of a file of a known ``format`` (one of FORMATS) as one EVENT_DTYPE array."""
+    return source_class(format)(path, width, height).read_all()
 
-        return V2eTextSource
-    if fmt == "dat":
-        from eventad.runtime.io.readers.dat import DatSource
 
-        return DatSource
-    if fmt == "aedat4":
-        from eventad.runtime.io.readers.aedat4 import Aedat4Source
-
-        return Aedat4Source
-    from eventad.runtime.io.readers.npz import NpzSource
-
-    return NpzSource
+def iter_events(
+    path: str | Path,
+    format: str,
+    width: int | None = None,
+    height: int | None = None,
+    *,
+    duration_us: int | None = None,
+    count: int | None = None,
+) -> Iterator[np.ndarray]:
+    """Stream a file of a known ``format`` as EVENT_DTYPE slices (see `EventSource.slices`)."""
+    return source_class(format)(path, width, height).slices(duration_us, count)
