@@ -10,7 +10,7 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
   (edges x C_in x C_out / s, skipped zeros counted) of the old kernel (a copy of the numba-loop
   kernel before the register tiles, heap accumulator, kept here only, with the same serial /
   prange dispatch) and the new `kernels.csr_messages`, each at 1 and 2 threads; fraction of the
-  host's peak (`eventad.commands.bench_async.host_peak_gmacs`, dense float32 BLAS on every
+  host's peak (`eventad.benchmarks.async_runtime.host_peak_gmacs`, dense float32 BLAS on every
   core); whether 1 and 2 threads gave the same bits (old and new each);
 * basis: `basis_messages_serial` (mode "kernel") old loop vs new tiles, C_out 16/32/64, float32
   and int32 z (nominal GMAC/s, edges x 4 x C_out / s);
@@ -19,7 +19,7 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
   midpoint, old graph code (a copy of the old spline conv, patched in) and new at 1/2 threads;
   `build_event_graph` of that window at 1 thread (serial search) and 2 (the parallel search
   forced on: by default it runs from `graph.PARALLEL_SEARCH_MIN_THREADS` threads).
-Features are ReLU outputs of standard normals (half zero) as in `bench_async.lut_kernel_isolated`.
+Features are ReLU outputs of standard normals (half zero) as in `async_runtime.lut_kernel_isolated`.
 """
 
 from __future__ import annotations
@@ -324,7 +324,7 @@ def _old_graph_code():
 
 
 def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
-    from eventad.commands.bench_async import _random_maps
+    from eventad.benchmarks.async_runtime import _random_maps
     from eventad.runtime.graph import network as gnn
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
@@ -416,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if bool(args.bundle) != bool(args.clip):
         sys.exit("--bundle and --clip go together")
-    from eventad.commands.bench_async import host_peak_gmacs
+    from eventad.benchmarks.async_runtime import host_peak_gmacs
 
     r: dict = {"load_average": [round(v, 2) for v in os.getloadavg()],
                "cpu_count": os.cpu_count(), "max_threads": threads.max_threads(),

@@ -3,8 +3,8 @@
     .venv/bin/python bench/bench_kernels_inrun.py BUNDLE CLIP [--threads 2] [--repeats 3]
                                                   [--out bench/results/kernels_inrun.json]
 
-One process, one tree: `bench_async.throughput` (50 ms micro-batches, 0.5 s of stream from the
-clip's 1.1 s mark) with `runtime.kernels.csr_messages_serial/_parallel` swapped between the
+One process, one tree: `async_runtime.throughput` (50 ms micro-batches, 0.5 s of stream from the
+clip's 1.1 s mark) with `runtime.graph.message_kernels.csr_messages_*` swapped between the
 current kernels and the old copies in bench/bench_kernels.py (`old_serial`, `old_parallel`),
 taking turns (old first on even rounds, new first on odd ones). Everything else is the current
 code, so the difference is the kernel's. Keys per variant: events_per_s, lut_gmacs_per_s,
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 def main(argv: list[str]) -> int:
     import bench_kernels as bk
 
-    from eventad.commands import bench_async as ba
+    from eventad.benchmarks import async_runtime as ba
     from eventad.runtime.core import threads
     from eventad.runtime.core.atomic import atomic_path
     from eventad.runtime.graph import message_kernels as kernels

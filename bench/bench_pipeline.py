@@ -49,12 +49,12 @@ def main(argv: list[str]) -> int:
 def measure(args: argparse.Namespace, tmp: Path) -> int:
     """The alternating passes; writes ``args.out``."""
     if not args.bundle:
-        from eventad.commands.bench_async import _export
+        from eventad.benchmarks.async_runtime import random_init_bundle
 
-        args.bundle = str(_export(args.config, tmp))
+        args.bundle = str(random_init_bundle(args.config, tmp))
     b = load_bundle(args.bundle)
     if not args.clip:
-        from eventad.commands.bench_async import simulate
+        from eventad.benchmarks.async_runtime import simulate
 
         cfg = b.config
         args.clip = str(simulate(0, tmp / "clip", cfg.sensor.width, cfg.sensor.height))

@@ -2,7 +2,7 @@
 
     python bench/incremental_split.py BUNDLE CLIP
 
-As `bench_async.incremental_vs_recompute`: a 1 s window filled in 50 ms steps up to the clip's
+As `async_runtime.incremental_vs_recompute`: a 1 s window filled in 50 ms steps up to the clip's
 1.1 s mark, then one 50 ms micro-batch. That update runs twice from copies of the filled state:
 as is, and with the window widened by 50 ms so that nothing expires; their difference is the
 expiry's share. Prints MACs per stage for both and for a from-scratch pass over the new window.
@@ -17,7 +17,7 @@ import sys
 def main(argv: list[str]) -> int:
     import numpy as np
 
-    from eventad.commands import bench_async as ba
+    from eventad.benchmarks import async_runtime as ba
     from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle

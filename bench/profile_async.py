@@ -15,7 +15,7 @@ import sys
 
 
 def main(argv: list[str]) -> int:
-    from eventad.commands import bench_async as ba
+    from eventad.benchmarks import async_runtime as ba
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
 

@@ -17,7 +17,7 @@ import time
 
 
 def main(argv: list[str]) -> int:
-    from eventad.commands.bench_async import _random_maps
+    from eventad.benchmarks.async_runtime import _random_maps
     from eventad.runtime.core import threads
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle

@@ -2,7 +2,7 @@
 
     python bench/throughput_once.py BUNDLE CLIP THREADS [STREAM_S]
 
-Uses only `eventad.commands.bench_async.throughput`, which every tree since the async runtime
+Uses only `eventad.benchmarks.async_runtime.throughput`, which every tree since the async runtime
 has, so the same file runs under an older install too (e.g. ``git worktree add /tmp/old REV;
 python3 -m venv /tmp/oldvenv; /tmp/oldvenv/bin/pip install -e /tmp/old``) and the two can be
 alternated on the same bundle and clip. THREADS sets the graph kernels' count where the tree
@@ -18,7 +18,7 @@ import sys
 def main(argv: list[str]) -> int:
     import numba
 
-    from eventad.commands import bench_async as ba
+    from eventad.benchmarks import async_runtime as ba
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
 

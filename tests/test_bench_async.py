@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from eventad.commands import bench_async as ba
+from eventad.benchmarks import async_runtime as ba
 from eventad.runtime.model.bundle import load_bundle
 
 

@@ -1,218 +1,22 @@
-"""`eventad bench async`: throughput, latency, work and overload of the asynchronous runtime.
-
-Measured per config (tiny, paper; bundles exported from random init unless given) on the events
-of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
-
-* ``events_per_s``: events processed per wall second at full speed into the config's window at
-  50 ms micro-batches on every core; ``events_per_s_by_threads`` {"1", "<cores>"} the same at 1
-  thread and at every core (``identical_across_threads``: the outputs' SHA-256 agree;
-  ``scaling_model``: Amdahl's law fitted to the two, projected to 12 cores); ``stage_ms``: mean
-  ms per 50 ms update by part (graph build, row insertion, stage-0 and pool-1 bookkeeping,
-  pooled stages, the spline kernels of each stage, the rest); ``events_per_s_by_micro_batch``
-  at 1, 5, 50 ms; ``batch_latency_ms`` {p50, p99}: time of one 5 ms micro-batch update;
-* ``incremental_vs_recompute``: a 1 s window, then one 50 ms micro-batch (with the expiry it
-  causes): cost of the incremental update vs a from-scratch pass over the new window, in MACs
-  and in wall time (our engine from empty, and the batch runtime ``GraphNetwork.run``); the
-  clip's rate rises over time, so ``incremental_vs_recompute_constant_rate`` repeats it on a
-  synthetic 0.5 Mev/s stream (the window then holds 20 micro-batches' worth of events), and
-  ``incremental_vs_recompute_localized`` on one whose activity stays in 4 moving blobs;
-* ``macs_per_event``: DAGr/AEGNN style, all events but the last processed, then the last alone
-  (repeated for ``--single-events`` events), mean and per layer; plus the sustained MACs per
-  event of the 5 ms run;
-* ``achieved_gmacs_per_s`` (all layers, 5 ms run), ``lut_gmacs_per_s`` (the LUT-mode layers'
-  kernel time) and ``host_peak_gmacs_per_s`` (dense float32 matmul, 2048^3, best of 5);
-* ``overload``: a synthetic stream at 10x the sustained 5 ms rate for ``--overload-s`` of stream
-  time, paced in real time, drop-oldest, in a child process: drops, lag, peak RSS vs the bound;
-* ``detection``: rush-out clips (``--seeds``), tiny bundle, full loop (CNN, head) at full speed,
-  with head updates every 5 ms and at frames only, in stream time from the anomaly onset (the
-  first frame showing the risky object) to the first risky-track evaluation that meets a
-  criterion: ``per_seed`` score above the highest score any track had before the onset;
-  ``score_rise`` 0.005 above its score at the onset frame; ``score_change`` moved by 0.001
-  either way (the first time the head output reflects post-onset events); ``half_excursion``
-  half way from the onset score to the risky track's most extreme later score (both runs);
-  ``fixed_0.5``.
-  With a random-init bundle only the timing criteria mean anything.
-
-The machine's load average is recorded: timings from a shared machine are lower bounds.
+"""Measurements of the asynchronous runtime (what `eventad bench async` reports; the fields are
+documented in eventad/commands/bench_async.py): throughput and per-stage times, thread scaling,
+incremental vs recompute, MACs per event, overload, detection delays, and the fixtures they run
+on (a random-init bundle, a simulated rush-out clip). Imported by the command, tests and bench/.
 """
 
 from __future__ import annotations
 
-import argparse
-
-HELP = "asynchronous runtime: events/s, latency, incremental vs recompute, MACs, overload"
+from pathlib import Path
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--configs", default="tiny,paper", help="comma-separated (default tiny,paper)")
-    p.add_argument(
-        "--bundle",
-        action="append",
-        default=[],
-        metavar="CONFIG=PATH",
-        help="use this bundle for a config instead of a random-init export",
-    )
-    p.add_argument(
-        "--stream-s",
-        type=float,
-        default=0.5,
-        help="stream seconds per throughput run (default 0.5)",
-    )
-    p.add_argument(
-        "--single-events",
-        type=int,
-        default=100,
-        help="events processed one at a time for macs_per_event (default 100)",
-    )
-    p.add_argument(
-        "--overload-s",
-        type=float,
-        default=10.0,
-        help="stream seconds of the 10x overload run (default 10; 0 = skip)",
-    )
-    p.add_argument("--seeds", default="0,1,2", help="rush-out seeds for detection delays")
-    p.add_argument(
-        "--skip-batch-runtime",
-        action="store_true",
-        help="do not time GraphNetwork.run on the 1 s window",
-    )
-    p.add_argument(
-        "--parts",
-        default="graph,overload,detection",
-        help="what to run: graph (throughput, ratios, MACs), overload, detection",
-    )
-    p.add_argument("--out", help="also write the JSON result here")
-
-
-def run(args: argparse.Namespace) -> dict:
-    import json
-    import os
-    import tempfile
-    from pathlib import Path
-
-    from eventad.runtime.core.atomic import atomic_path
-    from eventad.runtime.core.errors import InputError
-
-    configs = [c for c in args.configs.split(",") if c]
-    given = {}
-    for item in args.bundle:
-        if "=" not in item:
-            raise InputError("--bundle", "", expected="CONFIG=PATH", got=repr(item))
-        k, v = item.split("=", 1)
-        given[k] = v
-    seeds = [int(s) for s in args.seeds.split(",") if s != ""]
-    parts = {p for p in args.parts.split(",") if p}
-    if parts - {"graph", "overload", "detection"}:
-        raise InputError("--parts", "", expected="graph, overload, detection", got=args.parts)
-    if "overload" in parts and "graph" not in parts:
-        raise InputError("--parts", "overload needs graph (it runs at 10x the measured rate)")
-    if "detection" not in parts:
-        seeds = []
-    overload_s = args.overload_s if "overload" in parts else 0.0
-    with tempfile.TemporaryDirectory(prefix="eventad-bench-") as tmp:
-        tmp = Path(tmp)
-        bundles = {c: Path(given[c]) if c in given else _export(c, tmp) for c in configs}
-        clip_dirs = {s: simulate(s, tmp / f"rush-out-{s}") for s in sorted(set(seeds) | {0})}
-        result = run_all(
-            bundles,
-            clip_dirs,
-            simulate_at=lambda w, h: simulate(0, tmp / f"rush-out-0-{w}x{h}", w, h),
-            stream_s=args.stream_s,
-            single_events=args.single_events,
-            overload_s=overload_s,
-            seeds=seeds,
-            batch_runtime=not args.skip_batch_runtime,
-            graph="graph" in parts,
-        )
-    result["kind"] = "async"
-    result["load_average"] = list(os.getloadavg())
-    if args.out:
-        with atomic_path(args.out) as tmp_path:
-            Path(tmp_path).write_text(json.dumps(result, indent=1) + "\n")
-    return result
-
-
-def _export(config: str, tmp):
+def random_init_bundle(config: str, tmp: Path) -> Path:
+    """Export a built-in config from seeded random init (seed 0) to ``tmp/bundle-<config>``."""
     from eventad.export.exporter import export_bundle
     from eventad.runtime.core.config import load_config
 
     out = tmp / f"bundle-{config}"
     export_bundle(load_config(config), out, seed=0)
     return out
-
-
-def format_human(r: dict) -> str:
-    if not r.get("configs"):
-        return _format_detection(r)
-    lines = [
-        f"host peak {r['host_peak_gmacs_per_s']:.1f} GMAC/s (dense fp32 matmul), "
-        f"load average {r['load_average'][0]:.1f}"
-    ]
-    head = (
-        f"{'config':7s} {'ev/s 1ms':>10s} {'ev/s 5ms':>10s} {'ev/s 50ms':>10s} "
-        f"{'p50 ms':>7s} {'p99 ms':>7s} {'inc/rec*':>8s} {'MAC/ev':>9s} {'GMAC/s':>7s} "
-        f"{'LUT %pk':>7s}"
-    )
-    lines.append(head)
-    for name, c in r["configs"].items():
-        e = c["events_per_s_by_micro_batch"]
-        lines.append(
-            f"{name:7s} {e['1ms']:10.0f} {e['5ms']:10.0f} {e['50ms']:10.0f} "
-            f"{c['batch_latency_ms']['p50']:7.2f} {c['batch_latency_ms']['p99']:7.2f} "
-            f"{c['incremental_vs_recompute_constant_rate']['macs']:8.1f} "
-            f"{c['macs_per_event']['single_event_mean']:9.0f} "
-            f"{c['achieved_gmacs_per_s']:7.2f} {100 * c['lut_fraction_of_peak']:6.1f}%"
-        )
-        bt = c.get("events_per_s_by_threads", {})
-        model = c.get("scaling_model", {})
-        if bt:
-            lines.append(
-                "        50 ms by threads: "
-                + ", ".join(f"{k}: {v:.0f} ev/s" for k, v in bt.items())
-                + f" (identical: {c.get('identical_across_threads')}"
-                + (
-                    f"; Amdahl p {model['parallel_fraction']:.2f} -> "
-                    f"{model['speedup_12_cores']:.1f}x on 12 cores)"
-                    if "parallel_fraction" in model
-                    else ")"
-                )
-            )
-        sm = c.get("stage_ms")
-        if sm:
-            lines.append(
-                "        ms per 50 ms update: "
-                + ", ".join(f"{k} {v:.1f}" for k, v in sm.items() if k != "total")
-                + f"; total {sm['total']:.1f}"
-            )
-        ov = c.get("overload")
-        if ov:
-            lines.append(
-                f"        overload {ov['rate_hz'] / 1e6:.2f} Mev/s for "
-                f"{ov['stream_s']} s: "
-                f"dropped {ov['events_dropped']}/{ov['events_in']}, lag p99 "
-                f"{ov['lag_ms']['p99']:.0f} ms max {ov['lag_ms']['max']:.0f} ms, peak RSS "
-                f"{ov['peak_rss_mb']:.0f} MB (state bound {ov['state_bound_mb']:.0f} MB)"
-            )
-    lines.append("inc/rec*: MAC ratio at a constant 0.5 Mev/s; MAC/ev: one event alone (DAGr)")
-    return "\n".join(lines + [_format_detection(r)])
-
-
-def _format_detection(r: dict) -> str:
-    lines = []
-    d = r.get("detection")
-    if d:
-        for crit, label in (
-            ("half_excursion", "half excursion"),
-            ("per_seed", "calibrated threshold"),
-            ("score_rise", "score rise"),
-            ("score_change", "score change"),
-            ("fixed_0.5", "score >= 0.5"),
-        ):
-            lines.append(
-                f"detection delay ms ({label}): with inter-frame updates "
-                f"{d['with_inter_frame'][crit]}, frames only {d['frames_only'][crit]}"
-            )
-    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- measurements
