@@ -41,7 +41,8 @@ def test_kernel_tests_pass_when_numba_compiles_for(cpu):
     env = dict(os.environ, NUMBA_CPU_NAME=cpu)
     env.pop("NUMBA_CPU_FEATURES", None)
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *MODULES],
+        # no extra -q: with pyproject's addopts (-q) that makes -qq, which drops the "N passed" line
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *MODULES],
         cwd=ROOT,
         env=env,
         capture_output=True,
