@@ -10,7 +10,7 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
   (edges x C_in x C_out / s, skipped zeros counted) of the old kernel (a copy of the numba-loop
   kernel before the register tiles, heap accumulator, kept here only, with the same serial /
   prange dispatch) and the new `kernels.csr_messages`, each at 1 and 2 threads; fraction of the
-  host's peak (`eventad.commands.bench_async.host_peak_gmacs`, dense float32 BLAS on every
+  host's peak (`eventad.benchmarks.async_runtime.host_peak_gmacs`, dense float32 BLAS on every
   core); whether 1 and 2 threads gave the same bits (old and new each);
 * basis: `basis_messages_serial` (mode "kernel") old loop vs new tiles, C_out 16/32/64, float32
   and int32 z (nominal GMAC/s, edges x 4 x C_out / s);
@@ -19,7 +19,7 @@ Rows of the table (all in one process, old and new interleaved, best of ``--repe
   midpoint, old graph code (a copy of the old spline conv, patched in) and new at 1/2 threads;
   `build_event_graph` of that window at 1 thread (serial search) and 2 (the parallel search
   forced on: by default it runs from `graph.PARALLEL_SEARCH_MIN_THREADS` threads).
-Features are ReLU outputs of standard normals (half zero) as in `bench_async.lut_kernel_isolated`.
+Features are ReLU outputs of standard normals (half zero) as in `async_runtime.lut_kernel_isolated`.
 """
 
 from __future__ import annotations
@@ -34,10 +34,11 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from eventad.runtime import kernels, threads
-from eventad.runtime.atomic import atomic_path
+from eventad.runtime.core import threads
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.graph import message_kernels as kernels
 
-# The kernel of the commit before the register tiles (runtime/kernels.py `_row`, its serial and
+# The kernel of the commit before the register tiles (runtime/graph/message_kernels.py `_row`, its serial and
 # prange builds and their dispatch), kept here only as the "old" column of the ratio.
 OLD_FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
 
@@ -174,7 +175,7 @@ def old_lut_messages(x, src, dst, rows, table, agg):  # pragma: no cover - compi
 
 def layer_shapes(config: str) -> list[dict]:
     """(name, C_in, C_out, table entries, in-degree) of every conv of a config's graph layers."""
-    from eventad.runtime.config import load_config
+    from eventad.runtime.core.config import load_config
 
     cfg = load_config(config)
     shapes = []
@@ -283,8 +284,8 @@ def bench_launch(repeats: int) -> list[dict]:
 
 def _old_graph_code():
     """Patches restoring the pre-issue-13 batch spline conv (edge order, scatter) in gnn."""
-    from eventad.runtime import gnn
-    from eventad.runtime.spline import edge_attributes, lut_index, spline_basis
+    from eventad.runtime.graph import network as gnn
+    from eventad.runtime.graph.spline import edge_attributes, lut_index, spline_basis
 
     def edge_terms(pos, src, dst, w, width, height):
         dx = pos[src, 0] - pos[dst, 0]
@@ -323,10 +324,10 @@ def _old_graph_code():
 
 
 def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
-    from eventad.commands.bench_async import _random_maps
-    from eventad.runtime import gnn
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.clip import read_clip
+    from eventad.benchmarks.async_runtime import _random_maps
+    from eventad.runtime.graph import network as gnn
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     net = load_bundle(bundle).graph_network()
     ev = read_clip(clip_dir).events
@@ -352,7 +353,7 @@ def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
 
     fns = {"old_1": run_with(old, 1), "new_1": run_with(new, 1), "new_2": run_with(new, 2)}
     best = _best(fns, repeats)
-    from eventad.runtime import graph
+    from eventad.runtime.graph import event_graph as graph
 
     def build_with(k: int, parallel: bool):
         def go():
@@ -415,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if bool(args.bundle) != bool(args.clip):
         sys.exit("--bundle and --clip go together")
-    from eventad.commands.bench_async import host_peak_gmacs
+    from eventad.benchmarks.async_runtime import host_peak_gmacs
 
     r: dict = {"load_average": [round(v, 2) for v in os.getloadavg()],
                "cpu_count": os.cpu_count(), "max_threads": threads.max_threads(),

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 from eventad import __version__
 from eventad.commands.global_flags import add_global_flags
-from eventad.runtime.errors import EventADError
+from eventad.runtime.core.errors import EventADError
 
 # name -> module; order is the order shown by --help
 COMMANDS: dict[str, str] = {
@@ -159,7 +159,7 @@ def _message(exc: EventADError, args: argparse.Namespace) -> str:
     """The error's message for this command: an events file out of time order ends with
     'pass --sort-events', unless the command has no --sort-events (train, quantize): then
     with the way to sort a copy (eventad convert)."""
-    from eventad.runtime.events import CONVERT_HINT, SORT_HINT
+    from eventad.runtime.core.events import CONVERT_HINT, SORT_HINT
 
     text = str(exc)
     if getattr(exc, "hint", None) == SORT_HINT and not hasattr(args, "sort_events"):

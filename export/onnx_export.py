@@ -1,6 +1,6 @@
 """ONNX export of the image branch and the anomaly head, checked against PyTorch before writing.
 
-Every export goes to a temporary file next to the target (``eventad.runtime.atomic``), is
+Every export goes to a temporary file next to the target (``eventad.runtime.core.atomic``), is
 checked with ``onnx.checker``, run with onnxruntime (CPU) on non-trivial inputs and compared
 with the PyTorch module in eval mode; only if every output's largest absolute difference is
 ``<= atol + rtol max|ref|`` (default: the export gate's rule, export/parity.py, rtol = 1024 eps32,
@@ -53,10 +53,11 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from eventad.runtime.atomic import atomic_path
-from eventad.runtime.config import ModelConfig
-from eventad.runtime.errors import EventADError, InputError
-from eventad.runtime.preprocess import preprocess_image
+from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError
+from eventad.runtime.core.atomic import atomic_path
+from eventad.runtime.core.config import ModelConfig
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.model.preprocess import preprocess_image
 
 OPSET = 18
 METHODS = ("auto", "dynamo", "legacy")
@@ -64,16 +65,12 @@ MAC_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
 EXAMPLE_OBJECTS = 3  # export-time N: dynamo specialises sizes 0 and 1, so not 1
 
 
-class ParityError(EventADError):
-    """An exported model does not reproduce the PyTorch module within tolerance."""
-
-
 def smooth_frame(cfg: ModelConfig, seed: int = 0) -> Tensor:
     """A real-looking preprocessed frame ``[1, 3, H, W]``: smooth colour blobs plus fine noise.
 
     Low-resolution uniform noise (H/32 x W/32 cells) upsampled bilinearly, a horizontal
     gradient and 2% pixel noise, clipped to [0, 1] and quantised to a uint8 RGB frame, then the
-    runtime's own preprocessing (`eventad.runtime.preprocess.preprocess_image`: channel order,
+    runtime's own preprocessing (`eventad.runtime.model.preprocess.preprocess_image`: channel order,
     resize, /255, mean/std), so the export is checked on exactly what the runtime feeds it.
     """
     im = cfg.image
@@ -453,8 +450,6 @@ def _export_checked(
                         seq_err = extra_check(run_onnx, run_torch)
                         worst = max(worst, seq_err)
                     if atol is None:  # the export gate's rule per output (export/parity.py)
-                        from eventad.export.parity import PARITY_ATOL, PARITY_RTOL
-
                         bounds = {k: PARITY_ATOL + PARITY_RTOL * v for k, v in scale.items()}
                         ok = all(errors[k] <= bounds[k] for k in errors) and (
                             seq_err is None or seq_err <= max(bounds.values())

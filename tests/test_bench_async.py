@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import pytest
 
-from eventad.commands import bench_async as ba
-from eventad.runtime.bundle import load_bundle
+from eventad.benchmarks import async_runtime as ba
+from eventad.runtime.model.bundle import load_bundle
 
 
 @pytest.fixture(scope="module")

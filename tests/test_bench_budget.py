@@ -12,7 +12,7 @@ import pytest
 
 from eventad.cli import main
 from eventad.commands.bench_budget import MIN_SIM_FRAMES, _clips
-from eventad.runtime.config import BUILTIN_CONFIGS, config_from_dict, load_config
+from eventad.runtime.core.config import BUILTIN_CONFIGS, config_from_dict, load_config
 
 SMALL = ["--frames", "2", "--sim-frames", str(MIN_SIM_FRAMES), "--quick-calibration"]
 

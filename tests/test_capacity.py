@@ -15,9 +15,9 @@ from matplotlib.lines import Line2D
 from eventad.cli import main
 from eventad.reporting.capacity import capacity_rows, verdict_line
 from eventad.reporting.capacity_plot import capacity_figure, plot_capacity
-from eventad.runtime.budget import BudgetOptions, StreamLoad, budget_report
-from eventad.runtime.errors import InputError
-from eventad.runtime.profiles import load_profile
+from eventad.runtime.capacity.budget import BudgetOptions, StreamLoad, budget_report
+from eventad.runtime.capacity.chip_profiles import load_profile
+from eventad.runtime.core.errors import InputError
 from tests._capacity import hand_made_budget
 from tests.test_budget import CHIP, CPU_BLOCK, bundle, tiny_manifest  # noqa: F401 (fixture)
 

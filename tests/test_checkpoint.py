@@ -17,8 +17,8 @@ import torch
 from eventad.export.checkpoint import load_into, save_checkpoint
 from eventad.export.model import build_model
 from eventad.export.unpickle import RefusedGlobal, is_opaque, restricted_loads
-from eventad.runtime.config import load_config
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.config import load_config
+from eventad.runtime.core.errors import InputError
 
 
 def dagr_name(ours: str) -> str | None:
@@ -285,8 +285,7 @@ def test_config_override_disagreements_per_key(paper_model, tmp_path):
 
 
 def test_parity_gate_rule_and_failure_message():
-    from eventad.export.onnx_export import ParityError
-    from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityReport
+    from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError, ParityReport
 
     eps = float(np.finfo(np.float32).eps)
     assert 1024 * eps == PARITY_RTOL and 8 * eps == PARITY_ATOL

@@ -62,8 +62,8 @@ def test_export_quiet_after_the_command_is_accepted(tmp_path, capsys):
 
 
 def test_json_before_the_command(tmp_path, capsys):
-    from eventad.runtime.events import EVENT_DTYPE
-    from eventad.runtime.readers.npz import write_npz
+    from eventad.runtime.core.events import EVENT_DTYPE
+    from eventad.runtime.io.readers.npz import write_npz
 
     ev = np.zeros(4, EVENT_DTYPE)
     ev["t"], ev["p"] = [1, 2, 3, 9], 1

@@ -16,8 +16,8 @@ import pytest
 from eventad.cli import main
 from eventad.reporting.demo_report import DemoInputs, clip_series, read_scores, write_demo_report
 from eventad.reporting.parity_plot import parity_figure
-from eventad.runtime.clip import read_clip
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.clip_folders import read_clip
 from tests._capacity import hand_made_budget
 from tests.test_budget import tiny_manifest
 
@@ -38,7 +38,7 @@ GATE = {
 def demo(tmp_path_factory):
     """A demo folder: a 6-frame simulated clip, a checksummed placeholder bundle with a parity
     gate, hand-made scores (track 7 crosses 0.5 at frame 3) and per-frame latencies."""
-    from eventad.runtime.bundle import new_bundle
+    from eventad.runtime.model.bundle import new_bundle
 
     out = tmp_path_factory.mktemp("demo")
     argv = [

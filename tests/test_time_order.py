@@ -1,4 +1,4 @@
-"""Events out of time order: one check (eventad.runtime.events.check_time_order) on every path,
+"""Events out of time order: one check (eventad.runtime.core.events.check_time_order) on every path,
 a clear exit-2 error naming the file, the first offending index and both timestamps, and
 ``--sort-events`` (a stable sort by t) on the commands that read events."""
 
@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.errors import InputError
-from eventad.runtime.events import (
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.events import (
     EVENT_DTYPE,
     check_time_order,
     first_backward_step,
     sort_by_time,
 )
-from eventad.runtime.readers import open_events
-from eventad.runtime.readers.npz import read_npz, write_npz
+from eventad.runtime.io.readers import open_events
+from eventad.runtime.io.readers.npz import read_npz, write_npz
 from tests.test_readers import (
     expected_events,
     hand_dat,

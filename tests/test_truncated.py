@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from eventad.cli import main
-from eventad.runtime.errors import InputError
-from eventad.runtime.readers import open_events
-from eventad.runtime.readers.npz import read_npz, write_npz
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.io.readers import open_events
+from eventad.runtime.io.readers.npz import read_npz, write_npz
 from tests.test_readers import (
     H,
     W,

@@ -5,8 +5,8 @@ with --bundle CONFIG=DIR; any built-in config, runtime/configs/*.toml), in one p
 clip at the bundle's own sensor size (simulated once per size: rush-out, seed 0, --sim-frames
 frames; or --clip, which must match every config's sensor):
 
-1. calibrate this host with that bundle (runtime/calibrate.py; with async, also
-   runtime/calibrate_async.py) before the runs and again after them; the host profile takes the
+1. calibrate this host with that bundle (runtime/capacity/host_calibration.py; with async, also
+   runtime/capacity/async_calibration.py) before the runs and again after them; the host profile takes the
    mean of the two (a shared host drifts). The graph stage (batch) and the incremental updates
    (async) are timed at the clip's midpoint: outside the first --frames frames when the clip is
    long enough, but the same stream;
@@ -16,8 +16,8 @@ frames; or --clip, which must match every config's sensor):
 3. predicted events/s = R / u, u = binding utilisation of the host profile at the fixed load R
    (fp32, engine total), R = events of the span / its stream duration; u is the predicted
    seconds of work per second of stream, so R / u is the max-speed event rate;
-4. measured events/s = events / wall time of runtime/pipeline.run_clip (batch: `eventad run`)
-   or of runtime/realtime.run_clip_async at max speed (`eventad run --mode async --max-speed`);
+4. measured events/s = events / wall time of runtime/loops/batch.run_clip (batch: `eventad run`)
+   or of runtime/loops/realtime.run_clip_async at max speed (`eventad run --mode async --max-speed`);
 5. prediction_error = predicted / measured - 1 (positive: the model is optimistic). The
    per-config top-level keys are those of the async run (the batch run's when only batch runs).
 
@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 HELP = "predicted (budget + host calibration) vs measured events/s of the batch runtime"
 TARGET_ERROR = 0.15
@@ -121,7 +121,7 @@ def _sensor(bundle) -> tuple[int, int]:
 def _clips(args: argparse.Namespace, bundles: dict[str, Any], tmp: Path) -> dict[str, Any]:
     """config -> its clip: ``--clip`` (checked against every config's sensor), else one
     simulated rush-out clip (seed 0, ``--sim-frames``) per distinct sensor size."""
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     if args.clip:
         clip = read_clip(args.clip)
@@ -196,7 +196,7 @@ def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, 
     returns the prediction to make once the host profile is known."""
     import numpy as np
 
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         StreamLoad,
         estimate_work,
@@ -204,7 +204,7 @@ def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, 
         measure_event_graph,
         model_spec_from_manifest,
     )
-    from eventad.runtime.pipeline import OnnxBackend, run_clip
+    from eventad.runtime.loops.batch import OnnxBackend, run_clip
 
     sub, span, stream_s = _span(clip, frames)
     rate = span.shape[0] / stream_s
@@ -239,7 +239,7 @@ def _batch(config: str, bundle, clip, frames: int) -> Callable[[Any], dict[str, 
                 "stream_s": stream_s,
                 "objects_per_frame": objects,
                 "measured_s_per_stream_s": lat,
-                "measured_with": "runtime/pipeline.run_clip (eventad run --mode batch)",
+                "measured_with": "runtime/loops/batch.run_clip (eventad run --mode batch)",
             },
         )
 
@@ -254,15 +254,15 @@ def _async(
     the prediction to make once the host profile is known."""
     import numpy as np
 
-    from eventad.runtime.async_work import measure_async_work
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         estimate_work,
         model_spec_from_manifest,
     )
-    from eventad.runtime.pipeline import OnnxBackend
-    from eventad.runtime.preprocess import preprocess_image
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async, stream_span
+    from eventad.runtime.capacity.layer_macs import measure_async_work
+    from eventad.runtime.loops.batch import OnnxBackend
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async, stream_span
+    from eventad.runtime.model.preprocess import preprocess_image
 
     sub, span, _ = _span(clip, frames)
     t0, t1 = stream_span(span["t"], sub.frame_times_us)
@@ -341,7 +341,7 @@ def _async_prediction(
 ) -> dict[str, Any]:
     import numpy as np
 
-    from eventad.runtime.budget import StreamLoad, evaluate_chip
+    from eventad.runtime.capacity.budget import StreamLoad, evaluate_chip
 
     row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     # per update: overhead + its counted MACs at the calibrated rate (+ CNN/head at frames and
@@ -375,7 +375,7 @@ def _async_prediction(
             "run_macs": run_macs,
             "counters_match_run": counted.macs == run_macs,
             "update_latency_ms": latency,
-            "measured_with": "runtime/realtime.run_clip_async, max speed "
+            "measured_with": "runtime/loops/realtime.run_clip_async, max speed "
             "(eventad run --mode async --max-speed)",
         },
     )
@@ -383,7 +383,7 @@ def _async_prediction(
 
 def _mean_measurements(before: list, after: list) -> list:
     """Each measurement with the mean of its seconds in two calibrations (same work)."""
-    from eventad.runtime.calibrate import Measurement
+    from eventad.runtime.capacity.host_calibration import Measurement
 
     by_name = {m.name: m for m in after}
     return [
@@ -410,14 +410,14 @@ def _trial(
 ) -> dict[str, Any]:
     """Calibrate, run, calibrate again; predict with the mean of the two calibrations (a
     shared host drifts: the bracket keeps calibration and run at the same time)."""
-    from eventad.runtime.calibrate import (
+    from eventad.runtime.capacity.async_calibration import measure_async
+    from eventad.runtime.capacity.chip_profiles import load_profile
+    from eventad.runtime.capacity.host_calibration import (
         CalibrateOptions,
         calibrate,
         clip_window,
         write_host_profile,
     )
-    from eventad.runtime.calibrate_async import measure_async
-    from eventad.runtime.profiles import load_profile
 
     window = clip_window(clip.events, bundle.manifest["graph"]["window_us"])
     extra = []
@@ -509,7 +509,7 @@ def _one(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     if not configs:

@@ -110,11 +110,11 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def _report(out: Path, profile: dict) -> dict:
-    from eventad.runtime.errors import require_module
+    from eventad.runtime.core.errors import require_module
 
     require_module("matplotlib", "report")
     from eventad.reporting.demo_report import DemoInputs, write_demo_report
-    from eventad.runtime.metrics import EvalOptions
+    from eventad.runtime.eval.metrics import EvalOptions
 
     return write_demo_report(
         DemoInputs(

@@ -6,7 +6,7 @@
     eventad profile --list
     eventad profile calibrate --out FILE.toml [--bundle BUNDLE [--clip DIR]] [--quick]
 
-`calibrate` measures this host (runtime/calibrate.py) and writes a ``host`` profile.
+`calibrate` measures this host (runtime/capacity/host_calibration.py) and writes a ``host`` profile.
 
 Without --events or --rate the paper's loads are used (~560k ev/s normal, 10M ev/s peak).
 The human output is one verdict line per chip (`--wide`: every column); `--chart` draws the
@@ -22,7 +22,7 @@ from typing import Any
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
 from eventad.commands.events_arg import add_sort_events_argument
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 HELP = "budget a bundle against chip profiles (required vs available TOPS, bandwidth, verdict)"
 
@@ -198,7 +198,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _profiles(chip: str) -> list:
-    from eventad.runtime.profiles import load_all_profiles, load_profile
+    from eventad.runtime.capacity.chip_profiles import load_all_profiles, load_profile
 
     if chip == "all":
         return load_all_profiles()
@@ -225,13 +225,13 @@ def _sensor(manifest: dict[str, Any], source: Path) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from eventad.runtime.budget import (
+    from eventad.runtime.capacity.budget import (
         BudgetOptions,
         StreamLoad,
         budget_report,
         measure_event_graph,
     )
-    from eventad.runtime.profiles import load_all_profiles
+    from eventad.runtime.capacity.chip_profiles import load_all_profiles
 
     if args.list:
         return {"profiles": [p.summary() for p in load_all_profiles()]}
@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return run_calibrate(args)
     if args.bundle is None:
         raise InputError("BUNDLE", "a bundle folder is required (or use --list)")
-    from eventad.runtime.bundle import MANIFEST, load_bundle
+    from eventad.runtime.model.bundle import MANIFEST, load_bundle
 
     bundle = load_bundle(args.bundle)  # the one opening path: manifest + every file's sha256
     manifest = bundle.manifest
@@ -273,7 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fps = 20.0 if args.fps is None else args.fps
     fps_source = "given (--fps)" if args.fps is not None else "default 20"
     if args.events is not None:
-        from eventad.runtime.stream_stats import event_rate_stats
+        from eventad.runtime.capacity.stream_rates import event_rate_stats
 
         events, frame_times, clip_objects, clip_fps = _read_stream(
             args.events, manifest, mpath, sort_events=args.sort_events
@@ -328,7 +328,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     add_verdict_lines(report)
     report["wide"] = bool(args.wide)
     if args.chart:
-        from eventad.runtime.errors import require_module
+        from eventad.runtime.core.errors import require_module
 
         require_module("matplotlib", "report")
         from eventad.reporting.capacity_plot import plot_capacity
@@ -358,7 +358,7 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path, *, sort_event
     if Path(path).is_dir():
         import numpy as np
 
-        from eventad.runtime.clip import read_clip
+        from eventad.runtime.io.clip_folders import read_clip
 
         clip = read_clip(path, sort_events=sort_events)
         objects = (
@@ -367,18 +367,18 @@ def _read_stream(path: str, manifest: dict[str, Any], mpath: Path, *, sort_event
             else None
         )
         return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
-    from eventad.runtime.readers.npz import read_npz
+    from eventad.runtime.io.readers.npz import read_npz
 
     return read_npz(path, width, height, sort_events=sort_events), None, None, None
 
 
 def _measure_async(args: argparse.Namespace, events, frame_times, options):
     """Replay the first --measure-seconds of the stream through the bundle's incremental graph
-    branch (runtime/async_work.py). Without a clip, frames are assumed every 1 / fps s."""
+    branch (runtime/capacity/layer_macs.py). Without a clip, frames are assumed every 1 / fps s."""
     import numpy as np
 
-    from eventad.runtime.async_work import measure_async_work
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.capacity.layer_macs import measure_async_work
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(args.bundle)
     t = events["t"]
@@ -403,18 +403,18 @@ def _measure_async(args: argparse.Namespace, events, frame_times, options):
 
 def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
     """Measure this host and write a host profile to ``--out`` (validated by loading it)."""
-    from eventad.runtime.calibrate import (
+    from eventad.runtime.capacity.chip_profiles import load_profile
+    from eventad.runtime.capacity.host_calibration import (
         CalibrateOptions,
         calibrate,
         host_profile_path,
         write_host_profile,
     )
-    from eventad.runtime.profiles import load_profile
 
     if not args.out:
         raise InputError("--out", "calibrate needs --out FILE.toml")
     host_profile_path(args.out)
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(args.cal_bundle) if args.cal_bundle else None
     int8_bundle = load_bundle(args.cal_int8_bundle) if args.cal_int8_bundle else None
@@ -424,13 +424,13 @@ def run_calibrate(args: argparse.Namespace) -> dict[str, Any]:
     if args.clip:
         if bundle is None and int8_bundle is None:
             raise InputError("--clip", "only valid together with --bundle or --int8-bundle")
-        from eventad.runtime.calibrate import clip_window
-        from eventad.runtime.clip import read_clip
+        from eventad.runtime.capacity.host_calibration import clip_window
+        from eventad.runtime.io.clip_folders import read_clip
 
         events = read_clip(args.clip, sort_events=args.sort_events).events
         window = clip_window(events, (bundle or int8_bundle).manifest["graph"]["window_us"])
         if bundle is not None:  # the asynchronous runtime is float only
-            from eventad.runtime.calibrate_async import measure_async
+            from eventad.runtime.capacity.async_calibration import measure_async
 
             seg = 100_000 if args.quick else 250_000
             extra.append(lambda: measure_async(bundle, events, segment_us=seg))

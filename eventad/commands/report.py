@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _capacity(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str | None]:
     """(budget, where it came from) for --profile / --capacity; (None, None) without them."""
-    from eventad.runtime.errors import InputError
+    from eventad.runtime.core.errors import InputError
 
     for flag, v in (("--chip", args.chip), ("--events", args.events)):
         if v is not None and args.capacity is None:
@@ -75,7 +75,7 @@ def _capacity(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str | No
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.errors import InputError, require_module
+    from eventad.runtime.core.errors import InputError, require_module
 
     if args.max_clips < 1:
         raise InputError("--max-clips", "", expected=">= 1", got=args.max_clips)

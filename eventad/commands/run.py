@@ -90,9 +90,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from eventad.runtime.bundle import load_bundle
-    from eventad.runtime.pipeline import OnnxBackend, run_clip
-    from eventad.runtime.sources import open_run_input
+    from eventad.runtime.io.run_inputs import open_run_input
+    from eventad.runtime.loops.batch import OnnxBackend, run_clip
+    from eventad.runtime.model.bundle import load_bundle
 
     providers = apply_providers(args)  # first: a missing provider is exit 2 before any work
     bundle = load_bundle(args.bundle)
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> dict:
             print(f"\rframe {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
     if args.published_eval and args.mode == "async":
-        from eventad.runtime.errors import InputError
+        from eventad.runtime.core.errors import InputError
 
         raise InputError(
             "--published-eval", "reproduces the batch test script", expected="--mode batch"
@@ -149,7 +149,7 @@ def write_latency(path: str, per: str, stages: dict[str, list[float]]) -> None:
     """``{"unit": "ms", "per": per, "stages": {stage: [ms, ...]}}``, written atomically."""
     import json
 
-    from eventad.runtime.atomic import atomic_path
+    from eventad.runtime.core.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps({"unit": "ms", "per": per, "stages": stages}) + "\n")
@@ -158,8 +158,8 @@ def write_latency(path: str, per: str, stages: dict[str, list[float]]) -> None:
 def _run_async(args: argparse.Namespace, bundle, cfg, clip, backend) -> dict:
     import json
 
-    from eventad.runtime.atomic import atomic_path
-    from eventad.runtime.realtime import RealtimeOptions, run_clip_async
+    from eventad.runtime.core.atomic import atomic_path
+    from eventad.runtime.loops.realtime import RealtimeOptions, run_clip_async
 
     micro_batch_ms, head_rate_ms = cadence(args)
     opts = RealtimeOptions(

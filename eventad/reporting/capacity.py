@@ -1,4 +1,4 @@
-"""Capacity per chip, read from a budget (`eventad profile --json`, runtime/budget.budget_report).
+"""Capacity per chip, read from a budget (`eventad profile --json`, runtime/capacity/budget.budget_report).
 
 `capacity_rows(report)` turns each budget row into a `ChipCapacity`: the row's own per-engine
 utilisation at every load level, the engine that binds, each engine's efficiency factor with
@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 LEVELS = ("normal", "p99", "peak")
 PAPER_KIND = "paper-table"  # profiles/paper-*.toml: the paper's own analysis, one "total" engine
@@ -27,7 +27,7 @@ class EngineUse:
     key: str  # "cpu" | "gpu" | "dla" | "total" | "bandwidth"
     stages: tuple[str, ...]  # what runs on it (empty for bandwidth: shared by every engine)
     utilisation: dict[str, float]
-    efficiency: tuple[dict[str, Any], ...]  # runtime/budget.factor_basis entries
+    efficiency: tuple[dict[str, Any], ...]  # runtime/capacity/budget.factor_basis entries
 
     @property
     def label(self) -> str:

@@ -220,7 +220,7 @@ def capacity_figure(report: dict[str, Any], source: str = "profile"):
     groups = [(g, [c for c in rows if c.paper == g]) for g in (False, True)]
     groups = [(g, rs) for g, rs in groups if rs]
     if not groups:
-        from eventad.runtime.errors import InputError
+        from eventad.runtime.core.errors import InputError
 
         raise InputError(source, "no chip rows to draw", field="chips")
     units = [_layout(rs)[2] + 2.3 for _, rs in groups]

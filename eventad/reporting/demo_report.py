@@ -32,7 +32,7 @@ from eventad.reporting.document import (
     write_text,
 )
 from eventad.reporting.parity_plot import gate_rows, plot_parity
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 TITLE = "EventAD demo report"
 
@@ -72,7 +72,7 @@ def read_scores(path: Path) -> list[dict[str, Any]]:
 def clip_series(clip, rows: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
     """The clip as `plots.plot_risk` draws it: each track's score over time, the frame score
     (max over objects), the ground truth and the first frame at or above ``threshold``."""
-    from eventad.runtime.evaluate import clip_truth
+    from eventad.runtime.eval.evaluate import clip_truth
 
     tracks: dict[str, dict[str, list]] = {}
     best: dict[int, float] = {}
@@ -103,7 +103,7 @@ def clip_series(clip, rows: list[dict[str, Any]], threshold: float) -> dict[str,
 
 
 def _scores_section(inp: DemoInputs, blocks: list[Block]) -> list[str]:
-    from eventad.runtime.clip import read_clip
+    from eventad.runtime.io.clip_folders import read_clip
 
     series = clip_series(read_clip(inp.clip), read_scores(inp.scores), inp.threshold)
     plots.plot_risk([series], inp.out / "risk.png", threshold=inp.threshold, cols=1)
@@ -169,7 +169,7 @@ def _latency_section(inp: DemoInputs, blocks: list[Block]) -> list[str]:
 
 
 def _parity_section(inp: DemoInputs, blocks: list[Block]) -> list[str]:
-    from eventad.runtime.bundle import load_bundle
+    from eventad.runtime.model.bundle import load_bundle
 
     bundle = load_bundle(inp.bundle)  # verifies every listed file's size and sha256
     m = bundle.manifest

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from eventad.reporting import plots
-from eventad.runtime.errors import InputError
+from eventad.runtime.core.errors import InputError
 
 OK = "#2ca02c"
 FAIL = "#d62728"

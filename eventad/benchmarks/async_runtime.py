@@ -1,0 +1,696 @@
+"""Measurements of the asynchronous runtime (what `eventad bench async` reports; the fields are
+documented in eventad/commands/bench_async.py): throughput and per-stage times, thread scaling,
+incremental vs recompute, MACs per event, overload, detection delays, and the fixtures they run
+on (a random-init bundle, a simulated rush-out clip). Imported by the command, tests and bench/.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def random_init_bundle(config: str, tmp: Path) -> Path:
+    """Export a built-in config from seeded random init (seed 0) to ``tmp/bundle-<config>``."""
+    from eventad.export.exporter import export_bundle
+    from eventad.runtime.core.config import load_config
+
+    out = tmp / f"bundle-{config}"
+    export_bundle(load_config(config), out, seed=0)
+    return out
+
+
+# --------------------------------------------------------------------------- measurements
+
+
+def simulate(seed: int, out, width: int = 320, height: int = 240):
+    """Write a simulated rush-out clip (3 s, 20 fps, ``width`` x ``height``); its folder."""
+    from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
+
+    opts = ClipOptions(scenario="rush-out", seed=seed, width=width, height=height)
+    return write_clip(simulate_clip(opts), out)
+
+
+def host_peak_gmacs(n: int = 2048, repeats: int = 5) -> float:
+    """Dense float32 matmul n^3 MACs per second (best of ``repeats``), GMAC/s."""
+    import time
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n)).astype(np.float32)
+    b = rng.standard_normal((n, n)).astype(np.float32)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return n**3 / best / 1e9
+
+
+def lut_kernel_isolated(
+    c_in: int, c_out: int, entries: int, degree: int = 13, rows: int = 50_000
+) -> float:
+    """GMAC/s of the message kernel alone on random CSR data of one layer's shape (best of 3)."""
+    import time
+
+    import numpy as np
+
+    from eventad.runtime.graph.message_kernels import csr_messages as _csr_messages
+
+    rng = np.random.default_rng(0)
+    feats = np.maximum(rng.standard_normal((rows, c_in)), 0).astype(np.float32)
+    e = rows * degree
+    src = np.sort(rng.integers(0, rows, e))
+    widx = rng.integers(0, entries, e)
+    ptr = np.arange(0, e + 1, degree)
+    table = rng.standard_normal((entries, c_in, c_out)).astype(np.float32)
+    out = np.zeros((rows, c_out), np.float32)
+    _csr_messages(feats, src, widx, ptr, table, out)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        _csr_messages(feats, src, widx, ptr, table, out)
+        best = min(best, time.perf_counter() - t0)
+    return e * c_in * c_out / best / 1e9
+
+
+def _random_maps(net, seed: int = 0):
+    """Fusion maps with the bundle's channel counts (values do not change the work)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    chans = [net.stages[0].skip_weight.shape[0] - 3] + [
+        st.skip_weight.shape[0] - 2 - net.stages[i].skip_weight.shape[1]
+        for i, st in enumerate(net.stages[1:])
+    ]
+    sizes = [(64, 80), (32, 40), (16, 20), (8, 10), (4, 5)]
+    return [
+        rng.standard_normal((c, h, w)).astype(np.float32)
+        for c, (h, w) in zip(chans, sizes, strict=True)
+    ]
+
+
+def _feed(gnn, events, t0: int, t1: int, step_us: int, record: list | None = None) -> float:
+    """Update ``gnn`` with the events of (t0, t1] in steps of ``step_us``; wall seconds."""
+    import time
+
+    import numpy as np
+
+    t = events["t"]
+    total = 0.0
+    b = t0
+    while b < t1:
+        e = min(b + step_us, t1)
+        lo, hi = np.searchsorted(t, [b, e], side="right")
+        t_a = time.perf_counter()
+        st = gnn.update(events[lo:hi], e)
+        dt = time.perf_counter() - t_a
+        total += dt
+        if record is not None:
+            record.append((dt, int(hi - lo), st.macs.total()))
+        b = e
+    return total
+
+
+def throughput(
+    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int, warm_us: int = 100_000
+) -> dict:
+    """Full-speed updates of ``micro_us`` into ``window_us`` over ``stream_us`` of events.
+
+    The row store is sized up front for the stream's largest window plus micro-batch (as a
+    deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing."""
+    import numpy as np
+
+    from eventad.runtime.incremental.reference import IncrementalGNN
+
+    t = events["t"]
+    ticks = np.arange(t_start - warm_us, t_start + stream_us + micro_us, micro_us)
+    upto = np.searchsorted(t, ticks, side="right")
+    live = upto - np.searchsorted(t, ticks - window_us, side="right")
+    need = 2 * int(live.max() + np.diff(upto).max(initial=0))
+    gnn = IncrementalGNN(net, window_us, capacity=max(4096, 1 << max(need - 1, 1).bit_length()))
+    gnn.set_frame(_random_maps(net))
+    _feed(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
+    convs = [c for pair in gnn.convs for c in pair]
+    sec0 = {c.key: c.seconds for c in convs}
+    mac0 = gnn.macs.copy()
+    rec: list = []
+    parts = {  # exclusive parts of an update (the spline kernels are taken out below)
+        "graph_build": _timed(gnn.graph, "update"),  # neighbour search, expiry, re-search
+        "insert_rows": _timed(gnn, "_insert_rows"),  # image sampling, voxel ids of new events
+        "stage0": _timed(gnn, "_stage0"),  # conv1: CSR, skip, ReLU (its kernel below)
+        "pool1": _timed(gnn, "_pool1"),  # voxel members, pooled inputs, level-1 edges
+        "stages1_4": _timed(gnn, "_compute_levels"),  # layer2..5 and pooling 2..4
+    }
+    wall = _feed(gnn, events, t_start, t_start + stream_us, micro_us, rec)
+    n = sum(r[1] for r in rec)
+    ups = max(len(rec), 1)
+    spline: dict[str, float] = {}
+    for c in convs:  # spline message kernels, per stage
+        stage = c.key.split(".")[0]
+        spline[stage] = spline.get(stage, 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
+    stage_ms = {k: 1e3 * v[0] / ups for k, v in parts.items() if v is not None}
+    first = net.stages[0].name
+    if "stage0" in stage_ms:
+        stage_ms["stage0"] -= spline.get(first, 0.0)
+    if "stages1_4" in stage_ms:
+        stage_ms["stages1_4"] -= sum(v for k, v in spline.items() if k != first)
+    stage_ms.update({f"{k}.spline": v for k, v in spline.items()})
+    stage_ms["other"] = 1e3 * wall / ups - sum(stage_ms.values())
+    stage_ms["total"] = 1e3 * wall / ups
+    macs = gnn.macs.minus(mac0)
+    lut_keys = [c.key for c in convs if not c.kernel]
+    lut_macs = sum(
+        v
+        for k, v in macs.counts.items()
+        if any(k.startswith(key + ".") for key in lut_keys) and not k.endswith("skip")
+    )
+    lut_s = sum(c.seconds - sec0[c.key] for c in convs if not c.kernel)
+    lat = np.array([r[0] for r in rec]) * 1e3
+    return {
+        "events": n,
+        "wall_s": wall,
+        "events_per_s": n / wall if wall else 0.0,
+        "latency_ms": {
+            "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)),
+            "mean": float(lat.mean()),
+        },
+        "macs": macs.total(),
+        "macs_per_event": macs.total() / max(n, 1),
+        "macs_per_stage_per_event": {k: v / max(n, 1) for k, v in macs.per_stage().items()},
+        "gmacs_per_s": macs.total() / wall / 1e9 if wall else 0.0,
+        "lut_gmacs_per_s": lut_macs / lut_s / 1e9 if lut_s else 0.0,
+        "lut_layers": lut_keys,
+        "window_events": gnn.graph.num_live,
+        "stage_ms": stage_ms,
+        "output_digest": _digest(gnn),
+    }
+
+
+def _timed(obj, name: str) -> list[float] | None:
+    """Wrap ``obj.name`` so that its wall seconds accumulate in the returned one-item list
+    (None if ``obj`` has no such method)."""
+    import time
+
+    fn = getattr(obj, name, None)
+    if fn is None:
+        return None
+    acc = [0.0]
+
+    def wrapped(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc[0] += time.perf_counter() - t0
+
+    setattr(obj, name, wrapped)
+    return acc
+
+
+def _digest(gnn) -> str:
+    """SHA-256 of every stage's node positions and features after the run (bitwise identity)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for i in range(len(gnn.net.stages)):
+        st = gnn.stage(i)
+        for a in (st.pos, st.feats):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def thread_scaling(
+    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int
+) -> dict:
+    """``throughput`` at 1 thread and at every core (numba kernels), the outputs compared
+    bitwise, and Amdahl's model from the two: parallel fraction p = (1 - t_n/t_1) / (1 - 1/n),
+    speedup(k) = 1 / ((1 - p) + p / k), for k = 12 (AGX Orin's Cortex-A78AE cores)."""
+    from eventad.runtime.core import threads as graph_threads
+
+    n_max = graph_threads.max_threads()
+    threads = sorted({1, n_max})
+    runs = {}
+    for k in threads:
+        with graph_threads.use_threads(k):
+            runs[str(k)] = throughput(net, events, window_us, micro_us, t_start, stream_us)
+    digests = {r["output_digest"] for r in runs.values()}
+    model = {"threads_measured": threads}
+    if n_max > 1:
+        t1 = runs["1"]["wall_s"] / max(runs["1"]["events"], 1)
+        tn = runs[str(n_max)]["wall_s"] / max(runs[str(n_max)]["events"], 1)
+        p = max(0.0, min(1.0, (1 - tn / t1) / (1 - 1 / n_max)))
+        model.update(
+            parallel_fraction=p,
+            speedup_measured=t1 / tn,
+            speedup_12_cores=1 / ((1 - p) + p / 12),
+            events_per_s_12_cores_host_clock=runs["1"]["events_per_s"] / ((1 - p) + p / 12),
+        )
+    return {"threads": threads, "runs": runs, "identical": len(digests) == 1, "model": model}
+
+
+def constant_rate_events(
+    rate_hz: float, duration_us: int, width: int, height: int, blobs: int = 40, noise: float = 0.1
+):
+    """The synthetic constant-rate stream (runtime/loops/realtime.py SyntheticStream) as one array."""
+    from eventad.runtime.loops.realtime import SyntheticStream
+
+    src = SyntheticStream(rate_hz, duration_us, width, height, seed=5, blobs=blobs, noise=noise)
+    return src.read_until(src.t_end)
+
+
+def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> dict:
+    """A 1 s window, then one 50 ms micro-batch: incremental vs from-scratch cost.
+
+    ``macs_ceiling``: recompute MACs over the inserted events' own stage-0 MACs (no exact update
+    does less); ``lazy_5ms_read_50ms`` / ``eager_5ms``: the same 50 ms as 5 ms micro-batches
+    read once at 50 ms, stages 1..4 computed at the read / at every micro-batch.
+    """
+    import copy
+    import time
+
+    import numpy as np
+
+    from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs
+
+    window = 1_000_000
+    maps = _random_maps(net)
+    gnn = IncrementalGNN(net, window)
+    gnn.set_frame(maps)
+    _feed(gnn, events, t_start - window - 1, t_start, 50_000)
+    # the same 50 ms as 10 micro-batches of 5 ms, read once at 50 ms (a 50 ms head tick):
+    # lazy (stages 1..4 computed at the read) and eager (every stage at every micro-batch),
+    # each from a copy of the filled window (one copy at a time: 0.7 GB for tiny)
+    variants = {}
+    for name, lazy in (("lazy_5ms_read_50ms", True), ("eager_5ms", False)):
+        g2 = copy.deepcopy(gnn)
+        g2.lazy = lazy
+        rec2: list = []
+        t2 = _feed(g2, events, t_start, t_start + 50_000, 5_000, rec2)
+        t0 = time.perf_counter()
+        fl = g2.flush()
+        t2 += time.perf_counter() - t0
+        variants[name] = (sum(r[2] for r in rec2) + (fl.macs.total() if fl else 0), t2)
+        del g2
+    rec: list = []
+    t_inc = _feed(gnn, events, t_start, t_start + 50_000, 50_000, rec)
+    m_inc = rec[0][2]
+    win = gnn.graph.window_events()
+    fresh = IncrementalGNN(net, window)
+    fresh.set_frame(maps)
+    t0 = time.perf_counter()
+    st = fresh.update(win, t_start + 50_000)
+    t_scratch = time.perf_counter() - t0
+    m_rec = batch_macs(net, net.structure(win)).total()
+    out = {
+        "window_events": int(win.size),
+        "micro_batch_events": rec[0][1],
+        "incremental_macs": m_inc,
+        "recompute_macs": m_rec,
+        "macs": m_rec / m_inc if m_inc else 0.0,
+        "incremental_s": t_inc,
+        "recompute_s": t_scratch,
+        "wall": t_scratch / t_inc if t_inc else 0.0,
+        "recompute_engine_macs": st.macs.total(),
+    }
+    if batch_runtime:
+        t0 = time.perf_counter()
+        net.run(win, maps)
+        t_batch = time.perf_counter() - t0
+        out.update(batch_runtime_s=t_batch, wall_vs_batch_runtime=t_batch / t_inc)
+    # ceiling of "macs": the inserted events' own stage-0 rows (root, skip, every in-edge) are
+    # computed by any exact update, so recompute / incremental <= recompute / their MACs
+    st0 = net.stages[0]
+    per_row = sum(w.root.shape[0] * w.root.shape[1] for w in (st0.conv_a, st0.conv_b))
+    _, dst = gnn.graph.window_edges()
+    n_new = rec[0][1]
+    e_new = int(np.count_nonzero(dst >= win.size - n_new))
+    m_floor = n_new * (per_row + int(np.prod(st0.skip_weight.shape))) + e_new * per_row
+    out["stage0_new_events_macs"] = m_floor
+    out["macs_ceiling"] = m_rec / m_floor if m_floor else 0.0
+    for name, (m2, t2) in variants.items():
+        out[name] = {"incremental_macs": m2, "macs": m_rec / m2 if m2 else 0.0, "seconds": t2}
+    return out
+
+
+def single_event_macs(
+    net, events, window_us: int, t_start: int, count: int, expiry: bool = False
+) -> dict:
+    """DAGr style: all events before one processed, then that one alone; ``count`` times.
+
+    Without ``expiry`` the window is widened by the span of the measured events so that none
+    leaves it (insertion cost only, as DAGr and AEGNN count); with it, each event also expires
+    what slid out of the window.
+    """
+    import time
+
+    import numpy as np
+
+    from eventad.runtime.incremental.reference import IncrementalGNN
+
+    j = int(np.searchsorted(events["t"], t_start, side="right"))
+    span = int(events["t"][min(j + count, events.size - 1)] - t_start) + 1
+    gnn = IncrementalGNN(net, window_us if expiry else window_us + span)
+    gnn.set_frame(_random_maps(net))
+    _feed(gnn, events, t_start - window_us, t_start, 5_000)
+    macs, lat, per_stage = [], [], {}
+    for ev in events[j : j + count]:
+        one = np.array([ev])
+        t0 = time.perf_counter()
+        st = gnn.update(one, int(ev["t"]))
+        lat.append(time.perf_counter() - t0)
+        macs.append(st.macs.total())
+        for k, v in st.macs.per_stage().items():
+            per_stage[k] = per_stage.get(k, 0) + v
+    n = max(len(macs), 1)
+    return {
+        "events": len(macs),
+        "expiry": expiry,
+        "single_event_mean": float(np.mean(macs)),
+        "single_event_p50": float(np.percentile(macs, 50)),
+        "single_event_p99": float(np.percentile(macs, 99)),
+        "per_stage_mean": {k: v / n for k, v in per_stage.items()},
+        "single_event_latency_us": {
+            "p50": float(np.percentile(lat, 50) * 1e6),
+            "p99": float(np.percentile(lat, 99) * 1e6),
+        },
+    }
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM; reset at exec, unlike ru_maxrss), MB."""
+    import resource
+
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _overload_child(bundle: str, rate: float, stream_s: float, queue: int, cap: int) -> dict:
+    from eventad.runtime.incremental.reference import IncrementalGNN
+    from eventad.runtime.loops.realtime import RealtimeOptions, SyntheticStream, run_realtime
+    from eventad.runtime.model.bundle import load_bundle
+
+    b = load_bundle(bundle)
+    net = b.graph_network()
+    cfg = b.config
+    gnn = IncrementalGNN(net, cfg.graph.window_us)
+    gnn.set_frame(_random_maps(net))
+    warm = SyntheticStream(50_000, 20_000, cfg.sensor.width, cfg.sensor.height, seed=9)
+    run_realtime(warm, IncrementalGNN(net, cfg.graph.window_us), RealtimeOptions())  # compile
+    rss0 = _peak_rss_mb()
+    src = SyntheticStream(rate, int(stream_s * 1e6), cfg.sensor.width, cfg.sensor.height, seed=1)
+    opts = RealtimeOptions(
+        micro_batch_us=5_000,
+        head_rate_ms=None,
+        max_speed=False,
+        queue_events=queue,
+        max_lag_ms=50.0,
+        overload="drop-oldest",
+        max_window_events=cap,
+    )
+    res = run_realtime(src, gnn, opts)
+    s = res.summary()
+    s.update(
+        rss_before_mb=rss0,
+        peak_rss_mb=_peak_rss_mb(),
+        state_bound_mb=gnn.bytes_bound(cap, queue) / 2**20,
+        rate_hz=rate,
+        stream_s=stream_s,
+        generated=src.generated,
+        queue_events=queue,
+        max_window_events=cap,
+        max_lag_ms=50.0,
+        policy="drop-oldest",
+    )
+    return s
+
+
+def overload(bundle, rate: float, stream_s: float, window_us: int) -> dict:
+    """The overload run in a child process (clean peak RSS)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    queue = max(2_000, int(rate / 10 * 0.05))  # 50 ms of the sustainable rate
+    cap = max(20_000, int(rate / 10 * window_us / 1e6 * 10))
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return ex.submit(_overload_child, str(bundle), rate, stream_s, queue, cap).result()
+
+
+class _ClipView:
+    """Frames in [t0, t1] of a clip and its events in (t0 - window, t1] (a ClipSource)."""
+
+    def __init__(self, clip, t0: int, t1: int, window_us: int) -> None:
+        import numpy as np
+
+        self.clip = clip
+        ft = np.asarray(clip.frame_times_us, np.int64)
+        self.idx = np.flatnonzero((ft >= t0) & (ft <= t1))
+        self.frame_times_us = ft[self.idx]
+        ev = clip.events
+        self.events = ev[(ev["t"] > t0 - window_us) & (ev["t"] <= t1)]
+        self.width, self.height = clip.width, clip.height
+
+    def frame(self, i: int):
+        return self.clip.frame(int(self.idx[i]))
+
+    def boxes_at_frame(self, i: int):
+        return self.clip.boxes_at_frame(int(self.idx[i]))
+
+
+SCORE_RISE = 0.005  # "score rise" criterion: risky track's score this much above its first
+SCORE_CHANGE = 0.001  # "score change": the first time the head output moved this much
+
+
+def detection(
+    bundle, clip_dirs: dict, seeds: list[int], before_ms: int = 300, after_ms: int = 600
+) -> dict:
+    """Detection delay with head updates every 5 ms vs at frames only, per rush-out seed."""
+    import numpy as np
+
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.loops.batch import OnnxBackend
+    from eventad.runtime.loops.realtime import RealtimeOptions, detection_delay_ms, run_clip_async
+    from eventad.runtime.model.bundle import load_bundle
+
+    b = load_bundle(bundle)
+    cfg = b.config
+    backend = OnnxBackend(b, threads=1)
+    modes = {"with_inter_frame": 5.0, "frames_only": None}
+    out: dict = {
+        m: {
+            "per_seed": {},
+            "fixed_0.5": {},
+            "score_rise": {},
+            "score_change": {},
+            "half_excursion": {},
+            "response_ms": {},
+        }
+        for m in modes
+    }
+    lat: dict = {m: [] for m in modes}
+    for seed in seeds:
+        clip = read_clip(clip_dirs[seed])
+        gt = clip.ground_truth
+        onset = int(gt["anomaly_start_us"])
+        view = _ClipView(
+            clip, onset - before_ms * 1000, onset + after_ms * 1000, cfg.graph.window_us
+        )
+        runs = {
+            m: run_clip_async(
+                view, backend, cfg, RealtimeOptions(micro_batch_us=5_000, head_rate_ms=rate)
+            )
+            for m, rate in modes.items()
+        }
+        pre = [r["score"] for res in runs.values() for r in res.rows if r["t_us"] < onset]
+        thr = max(pre) + 1e-6 if pre else 0.5
+        risky = {int(k) for k in gt["risky_track_ids"]}
+        at_onset = [
+            r["score"]
+            for r in runs["frames_only"].rows
+            if r["t_us"] >= onset and r["track_id"] in risky
+        ]
+        post = [
+            r["score"]
+            for res in runs.values()
+            for r in res.rows
+            if r["t_us"] >= onset and r["track_id"] in risky
+        ]
+        ext = max(post, key=lambda v: abs(v - at_onset[0])) if at_onset else None
+        out.setdefault("excursion", {})[str(seed)] = (ext - at_onset[0]) if at_onset else None
+        for m, res in runs.items():
+            rows = res.rows
+            if at_onset and ext != at_onset[0]:  # half way from the onset score to its extreme
+                half = 0.5 * (ext - at_onset[0])
+                hit = [
+                    r["t_us"]
+                    for r in rows
+                    if r["t_us"] >= onset
+                    and r["track_id"] in risky
+                    and (r["score"] - at_onset[0]) * np.sign(half) >= abs(half)
+                ]
+                out[m]["half_excursion"][str(seed)] = (min(hit) - onset) / 1e3 if hit else None
+            if at_onset:  # the risky track's score has risen by SCORE_RISE over its first value
+                out[m]["score_rise"][str(seed)] = detection_delay_ms(
+                    rows, onset, risky, at_onset[0] + SCORE_RISE
+                )
+                moved = [
+                    r["t_us"]
+                    for r in rows
+                    if r["t_us"] >= onset
+                    and r["track_id"] in risky
+                    and abs(r["score"] - at_onset[0]) >= SCORE_CHANGE
+                ]
+                out[m]["score_change"][str(seed)] = (min(moved) - onset) / 1e3 if moved else None
+            out[m]["per_seed"][str(seed)] = detection_delay_ms(
+                rows, onset, gt["risky_track_ids"], thr
+            )
+            out[m]["fixed_0.5"][str(seed)] = detection_delay_ms(
+                rows, onset, gt["risky_track_ids"], 0.5
+            )
+            out[m]["response_ms"][str(seed)] = detection_delay_ms(
+                rows, onset, gt["risky_track_ids"], -1.0
+            )
+            lat[m] += [u["latency_ms"] for u in res.updates]
+        out.setdefault("threshold", {})[str(seed)] = thr
+        out.setdefault("onset_us", {})[str(seed)] = onset
+    for m in modes:
+        for crit in ("per_seed", "fixed_0.5", "score_rise", "score_change", "half_excursion"):
+            got = [v for v in out[m][crit].values() if v is not None]
+            out[m][f"{crit}_detected"] = len(got)
+            out[m][f"{crit}_mean_ms"] = float(np.mean(got)) if got else None
+        out[m]["update_latency_ms_p50"] = float(np.percentile(lat[m], 50)) if lat[m] else 0.0
+    out["model"] = b.manifest.get("source", {})
+    return out
+
+
+def run_all(
+    bundles: dict,
+    clip_dirs: dict,
+    *,
+    stream_s: float,
+    single_events: int,
+    overload_s: float,
+    seeds: list[int],
+    batch_runtime: bool,
+    graph: bool = True,
+    simulate_at=None,
+) -> dict:
+    """Every measurement above; the JSON result.
+
+    Each config's stream is the seed-0 rush-out clip simulated at that config's sensor size
+    (``simulate_at(width, height)`` -> clip folder; clip_dirs[0] where the sizes match)."""
+    from eventad.runtime.io.clip_folders import read_clip
+    from eventad.runtime.model.bundle import load_bundle
+
+    peak = host_peak_gmacs()
+    clip = read_clip(clip_dirs[0])
+    ev = clip.events
+    out: dict = {
+        "host_peak_gmacs_per_s": peak,
+        "stream": {
+            "clip": "rush-out seed 0 (simulated)",
+            "events": int(ev.size),
+            "mean_rate_hz": float(ev.size / ((ev["t"][-1] - ev["t"][0]) / 1e6)),
+        },
+        "configs": {},
+    }
+    streams: dict = {}
+
+    def stream_at(width: int, height: int) -> dict:
+        """The clip stream and the two constant-rate streams at one sensor size (cached)."""
+        if (width, height) not in streams:
+            c = clip
+            if (c.width, c.height) != (width, height):
+                if simulate_at is None:
+                    raise ValueError(f"no clip at {width}x{height} (pass simulate_at)")
+                c = read_clip(simulate_at(width, height))
+            e = c.events
+            streams[width, height] = {
+                "events": e,
+                "t_mid": int(e["t"][0] + 1_100_000),
+                "const": constant_rate_events(500_000, 1_200_000, width, height),
+                "local": constant_rate_events(
+                    500_000, 1_200_000, width, height, blobs=4, noise=0.0
+                ),
+                "info": {
+                    "clip": f"rush-out seed 0 (simulated, {width}x{height})",
+                    "events": int(e.size),
+                    "mean_rate_hz": float(e.size / ((e["t"][-1] - e["t"][0]) / 1e6)),
+                },
+            }
+        return streams[width, height]
+
+    out["constant_rate_stream"] = {
+        "rate_hz": 500_000,
+        "duration_us": 1_200_000,
+        "blobs": 40,
+        "noise": 0.1,
+        "localized_blobs": 4,
+        "localized_noise": 0.0,
+    }
+    for name, path in bundles.items() if graph else ():
+        b = load_bundle(path)
+        net = b.graph_network()
+        window = b.config.graph.window_us
+        stream_us = int(stream_s * 1e6)
+        sm = stream_at(b.config.sensor.width, b.config.sensor.height)
+        ev, t_mid, const, local = sm["events"], sm["t_mid"], sm["const"], sm["local"]
+        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us)
+        runs = {f"{m}ms": throughput(net, ev, window, m * 1000, t_mid, stream_us) for m in (1, 5)}
+        runs["50ms"] = by_threads["runs"][str(max(by_threads["threads"]))]
+        r5 = runs["5ms"]
+        c = {
+            "stream": sm["info"],
+            "window_us": window,
+            "events_per_s": runs["50ms"]["events_per_s"],
+            "threads": max(by_threads["threads"]),
+            "events_per_s_by_threads": {
+                k: v["events_per_s"] for k, v in by_threads["runs"].items()
+            },
+            "identical_across_threads": by_threads["identical"],
+            "scaling_model": by_threads["model"],
+            "stage_ms": runs["50ms"]["stage_ms"],
+            "events_per_s_by_micro_batch": {k: v["events_per_s"] for k, v in runs.items()},
+            "batch_latency_ms": r5["latency_ms"],
+            "throughput_runs": runs,
+            "incremental_vs_recompute": incremental_vs_recompute(net, ev, t_mid, batch_runtime),
+            "incremental_vs_recompute_constant_rate": incremental_vs_recompute(
+                net, const, 1_100_000, False
+            ),
+            "incremental_vs_recompute_localized": incremental_vs_recompute(
+                net, local, 1_100_000, False
+            ),
+            "macs_per_event": {
+                **single_event_macs(net, ev, window, t_mid, single_events),
+                "with_expiry": single_event_macs(
+                    net, ev, window, t_mid, single_events, expiry=True
+                ),
+                "sustained_5ms": r5["macs_per_event"],
+                "sustained_50ms": runs["50ms"]["macs_per_event"],
+            },
+            "achieved_gmacs_per_s": r5["gmacs_per_s"],
+            "lut_gmacs_per_s": r5["lut_gmacs_per_s"],
+            "lut_fraction_of_peak": r5["lut_gmacs_per_s"] / peak if peak else 0.0,
+            "lut_fraction_of_peak_50ms": runs["50ms"]["lut_gmacs_per_s"] / peak if peak else 0.0,
+        }
+        st0 = net.stages[0]
+        if st0.conv_a.mode == "lut":
+            iso = lut_kernel_isolated(*st0.conv_a.root.shape, st0.conv_a.table.shape[0] + 1)
+            c["lut_kernel_isolated_gmacs_per_s"] = iso
+            c["lut_kernel_isolated_fraction_of_peak"] = iso / peak if peak else 0.0
+        if overload_s > 0:
+            c["overload"] = overload(path, 10 * r5["events_per_s"], overload_s, window)
+        out["configs"][name] = c
+    if seeds and "tiny" in bundles:
+        out["detection"] = detection(bundles["tiny"], clip_dirs, seeds)
+    return out

@@ -1,0 +1,129 @@
+"""How many threads the graph kernels use: one process-wide setting, read by every kernel.
+
+``graph_threads(n)`` sets it (None or 0: every core, ``os.cpu_count()`` capped by numba's
+``NUMBA_NUM_THREADS``) and returns the count in effect; ``use_threads(n)`` sets it for a
+``with`` block. The parallel kernels (runtime/graph/message_kernels.py, numba ``prange`` over destination
+rows) call ``apply()`` first: ``numba.set_num_threads`` is per calling thread, so a worker
+thread that runs graph work gets the process-wide count too, not numba's default.
+
+The same count limits numpy's BLAS (the dense peak of the benchmarks, float64 object pooling)
+through threadpoolctl: BLAS pools start when numpy is imported, so an environment variable set
+later (``OPENBLAS_NUM_THREADS``) would not reach them.
+
+Results do not depend on the count: every output row is written by one thread, which sums its
+edges in a fixed order (tests/test_threads.py checks bitwise equality for 1 and 2 threads). The
+graph's dense products (root, skip, mode "kernel"'s x @ [K_0 | ...]) therefore go through the
+same row kernel (`kernels.linear_rows`), not BLAS: OpenBLAS sums in a different order at 1 and
+at 2 threads (measured on AVX2: 12 % of the batch runtime's stage-1 features differed).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import numba
+
+_LOCK = threading.Lock()
+_THREADS: int | None = None  # None: not set yet (all cores at first use)
+_BLAS_FIRST = None  # the first threadpool_limits object: it restores the libraries' defaults
+# called with the new count (None: unset again) when it changes; graph/int8_layers.py registers
+# the threads of its integer product here (core imports no room above it)
+_LISTENERS: list[Callable[[int | None], None]] = []
+
+
+def _set_blas_threads(n: int | None) -> None:
+    """Limit the loaded BLAS libraries to n threads (None: back to their own defaults)."""
+    global _BLAS_FIRST
+    from threadpoolctl import threadpool_limits
+
+    if n is None:
+        if _BLAS_FIRST is not None:
+            _BLAS_FIRST.restore_original_limits()
+            _BLAS_FIRST = None
+        return
+    limiter = threadpool_limits(limits=int(n), user_api="blas")
+    if _BLAS_FIRST is None:
+        _BLAS_FIRST = limiter
+
+
+def max_threads() -> int:
+    """Cores numba may use here: ``os.cpu_count()`` capped by ``NUMBA_NUM_THREADS``."""
+    return max(1, min(os.cpu_count() or 1, int(numba.config.NUMBA_NUM_THREADS)))
+
+
+def on_count_change(listener: Callable[[int | None], None]) -> None:
+    """Call ``listener(count)`` whenever the process-wide count changes (``None``: unset again).
+
+    When a count is already set, ``listener`` is called with it at once, so a module imported
+    after `graph_threads` starts in step (graph/int8_layers.py: its integer product's threads).
+    """
+    _LISTENERS.append(listener)
+    if _THREADS is not None:
+        listener(_THREADS)
+
+
+def _notify(count: int | None) -> None:
+    for listener in _LISTENERS:
+        listener(count)
+
+
+def graph_threads(n: int | None = None) -> int:
+    """Set the graph kernels' thread count (None or 0: all cores); returns the count in effect.
+
+    Values above ``max_threads()`` are capped (numba cannot start more); negative values raise
+    ValueError. Also sets the threads of the int8 integer product (onnxruntime intra-op) and
+    of numpy's BLAS.
+    """
+    global _THREADS
+    if n is not None and int(n) < 0:
+        raise ValueError(f"threads {n!r}; expected a count >= 1, or 0/None for all cores")
+    count = max_threads() if not n else min(int(n), max_threads())
+    with _LOCK:
+        changed = count != _THREADS
+        _THREADS = count
+    if changed:
+        _notify(count)
+        _set_blas_threads(count)
+    numba.set_num_threads(count)
+    return count
+
+
+def get_graph_threads() -> int:
+    """The process-wide count (all cores until `graph_threads` is called)."""
+    return max_threads() if _THREADS is None else _THREADS
+
+
+def apply() -> int:
+    """Make numba's count in the calling thread the process-wide one; returns it.
+
+    Until `graph_threads` is first called, the calling thread's own numba count is left as it
+    is (numba's default: all cores; or what ``numba.set_num_threads`` set in this thread).
+    """
+    n = _THREADS
+    if n is None:
+        return numba.get_num_threads()
+    if numba.get_num_threads() != n:
+        numba.set_num_threads(n)
+    return n
+
+
+@contextmanager
+def use_threads(n: int | None) -> Iterator[int]:
+    """``with use_threads(2) as k:`` the graph kernels use k threads inside; after the block the
+    previous setting is back (unset included: then this thread's numba count is restored)."""
+    global _THREADS
+    old, old_numba = _THREADS, numba.get_num_threads()
+    try:
+        yield graph_threads(n)
+    finally:
+        if old is None:
+            with _LOCK:
+                _THREADS = None
+            _notify(None)
+            _set_blas_threads(None)
+            numba.set_num_threads(old_numba)
+        else:
+            graph_threads(old)
