@@ -29,8 +29,19 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(PY) .ci/import_contracts.py
 
+# Every benchmark that needs no input of yours, each writing bench/results/<name>.json and a
+# short table (bench/README.md lists them, and the scripts that need a bundle and a clip).
+BENCH_OUT ?= bench/results
 bench: $(STAMP)
-	@for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	mkdir -p $(BENCH_OUT)
+	$(VENV)/bin/eventad bench async --out $(BENCH_OUT)/async.json
+	$(VENV)/bin/eventad bench budget --out $(BENCH_OUT)/budget.json
+	$(VENV)/bin/eventad bench quantize --out $(BENCH_OUT)/quantize.json
+	$(VENV)/bin/eventad bench eval --out $(BENCH_OUT)/eval.json
+	$(PY) bench/bench_kernels.py --quick --out $(BENCH_OUT)/kernels.json
+	$(PY) bench/bench_pipeline.py --out $(BENCH_OUT)/pipeline.json
+	$(PY) bench/bench_readers.py --json $(BENCH_OUT)/readers.json
+	$(PY) bench/bench_v2e.py --out $(BENCH_OUT)/v2e.json
 
 fuzz: $(STAMP)
 	EVENTAD_FUZZ_EXAMPLES=2000 $(PY) -m pytest -q tests -k fuzz

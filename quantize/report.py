@@ -131,7 +131,7 @@ def format_markdown(r: Mapping[str, Any]) -> str:
         "## Size and speed",
         "",
         "Speed: the probe inputs on this machine while "
-        "quantizing (best of 5, library default threads); `bench/bench_quantize.py` is "
+        "quantizing (best of 5, library default threads); `eventad bench quantize` is "
         "the benchmark.",
         "",
         "| file | fp32 bytes | int8 bytes | ratio |",

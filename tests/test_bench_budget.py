@@ -29,10 +29,13 @@ def bundle_213(tmp_path_factory):
     return out
 
 
-def test_bench_budget_runs_at_the_bundles_sensor(bundle_213, capsys):
+def test_bench_budget_runs_at_the_bundles_sensor(bundle_213, capsys, tmp_path):
     argv = ["bench", "budget", "--configs", "small", "--bundle", f"small={bundle_213}", *SMALL]
-    assert main([*argv, "--json", "--quiet"]) == 0
-    r = json.loads(capsys.readouterr().out)["configs"]["small"]
+    out = tmp_path / "results" / "budget.json"
+    assert main([*argv, "--out", str(out), "--json", "--quiet"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == printed  # `make bench`'s file: the same result
+    r = printed["configs"]["small"]
     assert r["sensor"] == "213x160" and r["clip_events"] > 0
     assert r["primary_mode"] == "async"
     for mode in ("batch", "async"):

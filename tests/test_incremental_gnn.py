@@ -235,6 +235,39 @@ def test_macs_of_a_full_pass_equal_the_batch_count(net, rng):
     assert one.macs.counts["conv1.conv_a.root"] == ci * co
 
 
+def test_stage_timer_sees_every_part_and_changes_nothing(net, rng):
+    """The runtime's own per-part timer (what `eventad bench async` reads): every part of
+    UPDATE_PARTS is entered and timed, lazy flushes count as stages1_4, and the outputs are
+    the bits of an untimed run."""
+    from eventad.runtime.core.progress import StageTimer
+    from eventad.runtime.incremental.network import UPDATE_PARTS
+
+    ev = random_events(rng, 4000, 320, 240, duration_us=40_000)
+    maps = _random_maps(net, rng)
+    plain, timed = IncrementalGNN(net, 30_000), IncrementalGNN(net, 30_000, lazy=True)
+    timed.timer = StageTimer(UPDATE_PARTS)
+    entered: list[str] = []
+    original = timed.timer.part
+
+    def spy(name):
+        entered.append(name)
+        return original(name)
+
+    timed.timer.part = spy
+    for inc in (plain, timed):
+        inc.set_frame(maps)
+        for chunk in np.array_split(ev, 4):
+            inc.update(chunk)
+        inc.flush()
+    assert set(timed.timer.seconds) == set(UPDATE_PARTS)
+    assert set(entered) == set(UPDATE_PARTS) and entered.count("stages1_4") == 1  # one flush
+    assert all(v > 0 for v in timed.timer.seconds.values())
+    for s in range(5):
+        a, b = plain.stage(s), timed.stage(s)
+        np.testing.assert_array_equal(a.pos, b.pos)
+        np.testing.assert_array_equal(a.feats, b.feats)
+
+
 def test_expiry_empties_the_state(net, rng):
     ev = random_events(rng, 500, 320, 240, duration_us=20_000)
     inc = IncrementalGNN(net, 10_000)

@@ -122,6 +122,8 @@ def throughput(
     deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing."""
     import numpy as np
 
+    from eventad.runtime.core.progress import StageTimer
+    from eventad.runtime.incremental.network import UPDATE_PARTS
     from eventad.runtime.incremental.reference import IncrementalGNN
 
     t = events["t"]
@@ -136,21 +138,18 @@ def throughput(
     sec0 = {c.key: c.seconds for c in convs}
     mac0 = gnn.macs.copy()
     rec: list = []
-    parts = {  # exclusive parts of an update (the spline kernels are taken out below)
-        "graph_build": _timed(gnn.graph, "update"),  # neighbour search, expiry, re-search
-        "insert_rows": _timed(gnn, "_insert_rows"),  # image sampling, voxel ids of new events
-        "stage0": _timed(gnn, "_stage0"),  # conv1: CSR, skip, ReLU (its kernel below)
-        "pool1": _timed(gnn, "_pool1"),  # voxel members, pooled inputs, level-1 edges
-        "stages1_4": _timed(gnn, "_compute_levels"),  # layer2..5 and pooling 2..4
-    }
+    # exclusive parts of an update, timed by the runtime itself (network.UPDATE_PARTS); the
+    # spline kernels are taken out of stage0 / stages1_4 below
+    gnn.timer = StageTimer(UPDATE_PARTS)
     wall = _feed(gnn, events, t_start, t_start + stream_us, micro_us, rec)
+    gnn.timer, parts = None, gnn.timer.seconds
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
     spline: dict[str, float] = {}
     for c in convs:  # spline message kernels, per stage
         stage = c.key.split(".")[0]
         spline[stage] = spline.get(stage, 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
-    stage_ms = {k: 1e3 * v[0] / ups for k, v in parts.items() if v is not None}
+    stage_ms = {k: 1e3 * v / ups for k, v in parts.items()}
     first = net.stages[0].name
     if "stage0" in stage_ms:
         stage_ms["stage0"] -= spline.get(first, 0.0)
@@ -187,27 +186,6 @@ def throughput(
         "stage_ms": stage_ms,
         "output_digest": _digest(gnn),
     }
-
-
-def _timed(obj, name: str) -> list[float] | None:
-    """Wrap ``obj.name`` so that its wall seconds accumulate in the returned one-item list
-    (None if ``obj`` has no such method)."""
-    import time
-
-    fn = getattr(obj, name, None)
-    if fn is None:
-        return None
-    acc = [0.0]
-
-    def wrapped(*a, **k):
-        t0 = time.perf_counter()
-        try:
-            return fn(*a, **k)
-        finally:
-            acc[0] += time.perf_counter() - t0
-
-    setattr(obj, name, wrapped)
-    return acc
 
 
 def _digest(gnn) -> str:

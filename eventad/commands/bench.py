@@ -1,13 +1,17 @@
 """`eventad bench KIND`: benchmarks that print one JSON object (with --json) and a short table.
 
 Each kind lives in its own module ``eventad/commands/bench_<kind>.py`` with ``HELP``,
-``add_arguments(parser)``, ``run(args) -> dict`` and optional ``format_human``.
+``add_arguments(parser)``, ``run(args) -> dict`` and optional ``format_human``. Every kind takes
+``--out FILE.json``: the JSON result is also written there (atomically). This is the one entry
+point of these benchmarks; ``make bench`` runs each into bench/results/ (bench/README.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import json
+from pathlib import Path
 
 from eventad.commands.global_flags import add_global_flags
 from eventad.commands.providers import add_providers_argument, apply_providers
@@ -34,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         mod.add_arguments(sp)
         if not any(a.dest == "providers" for a in sp._actions):
             add_providers_argument(sp)
+        if not any(a.dest == "out" for a in sp._actions):
+            sp.add_argument("--out", metavar="FILE.json", help="also write the JSON result here")
         add_global_flags(sp)
 
 
@@ -43,7 +49,18 @@ def run(args: argparse.Namespace) -> dict:
     result = _module(args.kind).run(args)
     if isinstance(result, dict):
         result.setdefault("providers", providers)
+        if getattr(args, "out", None):
+            _write_json(Path(args.out), result)
     return result
+
+
+def _write_json(path: Path, result: dict) -> None:
+    """The result as indented JSON at ``path`` (temporary file, then rename)."""
+    from eventad.runtime.core.atomic import atomic_path
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(result, indent=1, default=str) + "\n")
 
 
 def format_human(result: dict) -> str:

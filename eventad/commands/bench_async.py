@@ -10,7 +10,8 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   thread and at every core (``identical_across_threads``: the outputs' SHA-256 agree;
   ``scaling_model``: Amdahl's law fitted to the two, projected to 12 cores); ``stage_ms``: mean
   ms per 50 ms update by part (graph build, row insertion, stage-0 and pool-1 bookkeeping,
-  pooled stages, the spline kernels of each stage, the rest); ``events_per_s_by_micro_batch``
+  pooled stages, the spline kernels of each stage, the rest; timed by the runtime itself:
+  ``IncrementalGNN.timer``, a ``StageTimer`` over ``UPDATE_PARTS``); ``events_per_s_by_micro_batch``
   at 1, 5, 50 ms; ``batch_latency_ms`` {p50, p99}: time of one 5 ms micro-batch update;
 * ``incremental_vs_recompute``: a 1 s window, then one 50 ms micro-batch (with the expiry it
   causes): cost of the incremental update vs a from-scratch pass over the new window, in MACs
@@ -83,17 +84,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="graph,overload,detection",
         help="what to run: graph (throughput, ratios, MACs), overload, detection",
     )
-    p.add_argument("--out", help="also write the JSON result here")
 
 
 def run(args: argparse.Namespace) -> dict:
-    import json
     import os
     import tempfile
     from pathlib import Path
 
     from eventad.benchmarks.async_runtime import random_init_bundle, run_all, simulate
-    from eventad.runtime.core.atomic import atomic_path
     from eventad.runtime.core.errors import InputError
 
     configs = [c for c in args.configs.split(",") if c]
@@ -129,9 +127,6 @@ def run(args: argparse.Namespace) -> dict:
         )
     result["kind"] = "async"
     result["load_average"] = list(os.getloadavg())
-    if args.out:
-        with atomic_path(args.out) as tmp_path:
-            Path(tmp_path).write_text(json.dumps(result, indent=1) + "\n")
     return result
 
 

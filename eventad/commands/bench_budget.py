@@ -341,19 +341,27 @@ def _async_prediction(
 ) -> dict[str, Any]:
     import numpy as np
 
-    from eventad.runtime.capacity.budget import StreamLoad, evaluate_chip
+    from eventad.runtime.capacity.budget import (
+        FLOPS_PER_MAC,
+        StreamLoad,
+        evaluate_chip,
+        update_service_s,
+    )
 
     row = evaluate_chip(profile, work, StreamLoad.fixed(rate), options, model)[0]
     # per update: overhead + its counted MACs at the calibrated rate (+ CNN/head at frames and
     # ticks), against the update latencies the run recorded
     eff, peak = row["efficiency"], row["available_tops"] * 1e12
     lat = row["latency"]
-    per_update = (
-        np.asarray(counted.update_macs, np.float64) * 2 / (eff["gather"] * peak)
-        + eff.get("update_overhead_us", 0.0) / 1e6
-        + np.asarray(counted.update_is_frame) * lat["frame_ms"] / 1e3
-        + np.asarray(counted.update_is_head_tick) * 2 * work.head_tick_macs / (eff["dense"] * peak)
-    ) * 1e3
+    per_update = 1e3 * update_service_s(  # the budget's own per-update model, per update
+        np.asarray(counted.update_macs, np.float64),
+        eff["gather"] * peak,
+        overhead_s=eff.get("update_overhead_us", 0.0) / 1e6,
+        head_ticks=np.asarray(counted.update_is_head_tick, np.float64),
+        head_tick_s=FLOPS_PER_MAC * work.head_tick_macs / (eff["dense"] * peak),
+        frames=np.asarray(counted.update_is_frame, np.float64),
+        frame_s=lat["frame_ms"] / 1e3,
+    )
     latency = {
         "predicted_p50": float(np.percentile(per_update, 50)),
         "measured_p50": float(np.percentile(got, 50)),

@@ -1146,6 +1146,31 @@ def max_event_rate(
     }
 
 
+def update_service_s(
+    graph_macs,
+    gather_ops_per_s: float,
+    *,
+    overhead_s: float = 0.0,
+    head_ticks=0.0,
+    head_tick_s: float = 0.0,
+    frames=0.0,
+    frame_s: float = 0.0,
+):
+    """Service time (s) of an update: overhead + 2 graph_MACs / (sustained gather ops/s)
+    + head_ticks x head_tick_s + frames x frame_s.
+
+    The one per-update model: `latency_estimate` applies it to the mean update of a load level
+    (head_ticks = the share of updates with a tick, frames = 0), `eventad bench budget` to each
+    update of a run (its counted MACs; head_ticks, frames 0/1 per update). Scalars or numpy
+    arrays of one length."""
+    return (
+        overhead_s
+        + FLOPS_PER_MAC * graph_macs / gather_ops_per_s
+        + head_ticks * head_tick_s
+        + frames * frame_s
+    )
+
+
 def latency_estimate(
     work: Work,
     load: StreamLoad,
@@ -1169,25 +1194,24 @@ def latency_estimate(
     None at a level whose binding utilisation exceeds 1: the queue grows without bound.
     Peak = the chip figure in ops/s (avail_tops x 1e12)."""
     peak = avail_tops * 1e12
-    frame_s = FLOPS_PER_MAC * work.frame_macs / (eff["dense_efficiency"] * peak)
+    dense_ops = eff["dense_efficiency"] * peak
+    frame_s = FLOPS_PER_MAC * work.frame_macs / dense_ops
     if work.mode == "async":
         period = work.micro_batch_ms / 1e3
-        tick_share = min(1.0, work.head_ticks_per_s * period)
-        head_s = tick_share * FLOPS_PER_MAC * work.head_tick_macs / (eff["dense_efficiency"] * peak)
-        fixed = eff.get("update_overhead_us", 0.0) / 1e6 + head_s
+        extra = {
+            "overhead_s": eff.get("update_overhead_us", 0.0) / 1e6,
+            "head_ticks": min(1.0, work.head_ticks_per_s * period),  # share of updates
+            "head_tick_s": FLOPS_PER_MAC * work.head_tick_macs / dense_ops,
+        }
     else:
         period = 1.0 / work.fps
-        fixed = frame_s
+        extra = {"frames": 1.0, "frame_s": frame_s}
+    gather_ops = eff["gather_efficiency"] * (peak if graph_tops is None else graph_tops * 1e12)
     update, mean, worst = {}, {}, {}
     for lvl in LOAD_LEVELS:
-        graph_s = (
-            FLOPS_PER_MAC
-            * load.rate(lvl)
-            * period
-            * work.graph_macs_per_event
-            / (eff["gather_efficiency"] * (peak if graph_tops is None else graph_tops * 1e12))
+        u = update_service_s(
+            load.rate(lvl) * period * work.graph_macs_per_event, gather_ops, **extra
         )
-        u = fixed + graph_s
         ok = binding[lvl] <= 1.0
         update[lvl] = 1e3 * u if ok else None
         mean[lvl] = 1e3 * (period / 2 + u) if ok else None

@@ -127,3 +127,23 @@ class Progress:
 def from_args(args: Any) -> Progress:
     """The Progress of a CLI command: off with ``--quiet``, on otherwise (``--json`` too)."""
     return Progress(enabled=not getattr(args, "quiet", False))
+
+
+class StageTimer:
+    """Wall seconds per named part of a repeated computation, summed over calls (unrounded).
+
+    A runtime that accepts one (``IncrementalGNN.timer``) wraps each part of its work in
+    ``with timer.part(name):``; a benchmark reads ``seconds``. ``parts``: names reported even
+    when never entered (0.0)."""
+
+    def __init__(self, parts: tuple[str, ...] = ()) -> None:
+        self.seconds: dict[str, float] = dict.fromkeys(parts, 0.0)
+
+    @contextmanager
+    def part(self, name: str) -> Iterator[None]:
+        """Add the wall seconds of the ``with`` body to ``seconds[name]`` (also on errors)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0

@@ -65,12 +65,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from eventad.runtime.core import threads
 from eventad.runtime.core.errors import InputError
+from eventad.runtime.core.progress import StageTimer
 from eventad.runtime.graph.message_kernels import csr_messages as _csr_messages
 from eventad.runtime.graph.message_kernels import linear_rows as _linear_rows
 from eventad.runtime.graph.network import GraphNetwork, GraphOutput, GraphState, SplineWeights
@@ -422,6 +424,12 @@ def _rows_changed(new: np.ndarray, old: np.ndarray) -> np.ndarray:
     return np.any(new != old, axis=1) if new.shape[0] else np.zeros(0, bool)
 
 
+#: the parts of an update an `IncrementalGNN.timer` sees: neighbour search and expiry, image
+#: sampling and voxel ids of the new events, conv1 (CSR, skip, ReLU, its kernels), pool 1
+#: (members, pooled inputs, level-1 edges), layers 2..5 with pooling 2..4 (also in flush)
+UPDATE_PARTS = ("graph_build", "insert_rows", "stage0", "pool1", "stages1_4")
+
+
 class IncrementalGNN:
     """The five graph stages of a bundle over a sliding window, updated per micro-batch.
 
@@ -465,6 +473,9 @@ class IncrementalGNN:
             for st in net.stages
         ]
         self.macs = MacCounter()
+        # optional per-part wall time of update/flush (benchmarks: eventad bench async);
+        # parts: UPDATE_PARTS
+        self.timer: StageTimer | None = None
         self.frames: dict[int, list[np.ndarray]] = {}
         self.frame_index = NO_FRAME
         self._reset()
@@ -584,15 +595,21 @@ class IncrementalGNN:
         edges) are brought up to date; stages 1..4 wait for the next read (``flush``)."""
         before = self.macs.copy()
         g = self.graph
-        delta = g.update(events, t_now)
+        with self._part("graph_build"):
+            delta = g.update(events, t_now)
         e0, e1 = delta.expired
         n0, n1 = delta.inserted
         rows: dict[str, int] = {}
-        self._insert_rows(n0, n1)
+        with self._part("insert_rows"):
+            self._insert_rows(n0, n1)
         re_seq, re_old = delta.researched, delta.old_nbr
-        changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, re_seq, rows)
+        with self._part("stage0"):
+            changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, re_seq, rows)
         if self.levels:
-            touched, edge_dst = self._pool1(e0, e1, n0, n1, changed0, old_z0, lost, re_seq, re_old)
+            with self._part("pool1"):
+                touched, edge_dst = self._pool1(
+                    e0, e1, n0, n1, changed0, old_z0, lost, re_seq, re_old
+                )
             if self._pending is None:
                 self._pending = (touched, edge_dst)
             else:
@@ -601,7 +618,8 @@ class IncrementalGNN:
                     _union(self._pending[1], edge_dst),
                 )
             if not self.lazy:
-                self._compute_levels(rows)
+                with self._part("stages1_4"):
+                    self._compute_levels(rows)
         self._drop_old_frames()
         return UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, rows, self.macs.minus(before))
 
@@ -621,8 +639,13 @@ class IncrementalGNN:
             return None
         before = self.macs.copy()
         rows: dict[str, int] = {}
-        self._compute_levels(rows)
+        with self._part("stages1_4"):
+            self._compute_levels(rows)
         return UpdateStats(0, 0, 0, rows, self.macs.minus(before))
+
+    def _part(self, name: str):
+        """``self.timer.part(name)``, or a no-op context without a timer."""
+        return nullcontext() if self.timer is None else self.timer.part(name)
 
     def _compute_levels(self, rows: dict[str, int]) -> None:
         """Stages 1..4 for the voxels touched (and level-1 edge sets changed) since the last
