@@ -246,6 +246,22 @@ def test_int8_bundle_runs_in_the_runtime(int8_run, tiny_bundle, small_dataset):
     assert not np.array_equal(s8, s32)
 
 
+def test_int8_bundle_in_the_async_runtime_is_a_clear_error(int8_run, small_dataset, capsys):
+    """The asynchronous runtime runs float32 graph layers: an int8 bundle is refused with one
+    clear line (exit 2) naming the layers and what to do, not an AttributeError."""
+    from eventad.cli import main
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.incremental.reference import IncrementalGNN
+
+    _, _, out = int8_run
+    with pytest.raises(InputError, match=r"conv1\.conv_a.*are int8.*--mode batch"):
+        IncrementalGNN(load_bundle(out).graph_network(), 50_000)
+    clip = small_dataset / "test" / "rush-out-2"
+    assert main(["run", str(out), str(clip), "--mode", "async", "--max-speed"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "graph.precision" in err and "--mode batch" in err
+
+
 # ---- TensorRT readiness ---------------------------------------------------------------------
 
 

@@ -458,6 +458,21 @@ class IncrementalGNN:
                 expected=f"1..{t_window} us",
                 got=int(window_us),
             )
+        int8 = [
+            f"{st.name}.{part}"
+            for st in net.stages
+            for part, w in (("conv_a", st.conv_a), ("conv_b", st.conv_b))
+            if not isinstance(w, SplineWeights)
+        ]
+        if int8:
+            raise InputError(
+                "bundle",
+                "the asynchronous runtime runs float32 graph layers; this bundle's graph "
+                f"layers {', '.join(int8[:3])}{' ...' if len(int8) > 3 else ''} are int8",
+                field="graph.precision",
+                expected="a float32 graph (an `eventad export` bundle)",
+                hint="run an int8 bundle with --mode batch",
+            )
         self.net = net
         self.window_us = int(window_us)
         self.frame_policy = frame_policy
