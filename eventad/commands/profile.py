@@ -208,22 +208,6 @@ def _profiles(chip: str) -> list:
     return [load_profile(n) for n in names]
 
 
-def _sensor(manifest: dict[str, Any], source: Path) -> tuple[int, int]:
-    config = manifest.get("config")
-    sensor = config.get("sensor") if isinstance(config, dict) else None
-    if not isinstance(sensor, dict):
-        raise InputError(source, "missing key", field="config.sensor")
-    dims = []
-    for k in ("width", "height"):
-        v = sensor.get(k)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise InputError(
-                source, "", field=f"config.sensor.{k}", expected="an integer > 0", got=repr(v)
-            )
-        dims.append(v)
-    return dims[0], dims[1]
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from eventad.runtime.capacity.budget import (
         BudgetOptions,
@@ -273,9 +257,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fps = 20.0 if args.fps is None else args.fps
     fps_source = "given (--fps)" if args.fps is not None else "default 20"
     if args.events is not None:
-        from eventad.runtime.capacity.stream_rates import event_rate_stats
+        from eventad.runtime.capacity.stream_rates import event_rate_stats, read_stream
 
-        events, frame_times, clip_objects, clip_fps = _read_stream(
+        events, frame_times, clip_objects, clip_fps = read_stream(
             args.events, manifest, mpath, sort_events=args.sort_events
         )
         if args.objects is None and clip_objects is not None:
@@ -349,27 +333,6 @@ def add_verdict_lines(report: dict[str, Any]) -> None:
     lvl, limit = verdict_level(report), utilisation_limit(report)
     for row, cap in zip(report["chips"], capacity_rows(report), strict=True):
         row["verdict_line"] = verdict_line(cap, lvl, limit)
-
-
-def _read_stream(path: str, manifest: dict[str, Any], mpath: Path, *, sort_events: bool = False):
-    """(events, frame times, mean objects per frame, fps) of a clip folder; (events, None, None,
-    None) of an events file. ``sort_events``: sort events that go back in time (stably by t)."""
-    width, height = _sensor(manifest, mpath)
-    if Path(path).is_dir():
-        import numpy as np
-
-        from eventad.runtime.io.clip_folders import read_clip
-
-        clip = read_clip(path, sort_events=sort_events)
-        objects = (
-            float(np.mean([len(clip.boxes_at_frame(i)[0]) for i in range(clip.n_frames)]))
-            if clip.n_frames
-            else None
-        )
-        return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
-    from eventad.runtime.io.readers.npz import read_npz
-
-    return read_npz(path, width, height, sort_events=sort_events), None, None, None
 
 
 def _measure_async(args: argparse.Namespace, events, frame_times, options):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -124,3 +125,46 @@ def event_rate_stats(
     acc = RateAccumulator(window_us, source)
     acc.update(t_us)
     return acc.result()
+
+
+# --------------------------------------------------------------------------- the stream of a budget
+
+
+def manifest_sensor(manifest: dict[str, Any], source: str | Path) -> tuple[int, int]:
+    """(width, height) of a bundle manifest's ``config.sensor``; InputError naming ``source``."""
+    config = manifest.get("config")
+    sensor = config.get("sensor") if isinstance(config, dict) else None
+    if not isinstance(sensor, dict):
+        raise InputError(source, "missing key", field="config.sensor")
+    dims = []
+    for k in ("width", "height"):
+        v = sensor.get(k)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise InputError(
+                source, "", field=f"config.sensor.{k}", expected="an integer > 0", got=repr(v)
+            )
+        dims.append(v)
+    return dims[0], dims[1]
+
+
+def read_stream(
+    path: str | Path, manifest: dict[str, Any], mpath: str | Path, *, sort_events: bool = False
+):
+    """(events, frame times, mean objects per frame, fps) of a clip folder; (events, None, None,
+    None) of an events file (`eventad profile --events`), at the sensor of the bundle whose
+    manifest (read from ``mpath``) is given. ``sort_events``: sort events that go back in time
+    (stably by t)."""
+    width, height = manifest_sensor(manifest, mpath)
+    if Path(path).is_dir():
+        from eventad.runtime.io.clip_folders import read_clip
+
+        clip = read_clip(path, sort_events=sort_events)
+        objects = (
+            float(np.mean([len(clip.boxes_at_frame(i)[0]) for i in range(clip.n_frames)]))
+            if clip.n_frames
+            else None
+        )
+        return clip.events, np.asarray(clip.frame_times_us, np.int64), objects, float(clip.fps)
+    from eventad.runtime.io.readers.npz import read_npz
+
+    return read_npz(path, width, height, sort_events=sort_events), None, None, None
