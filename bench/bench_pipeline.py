@@ -49,15 +49,17 @@ def main(argv: list[str]) -> int:
 def measure(args: argparse.Namespace, tmp: Path) -> int:
     """The alternating passes; writes ``args.out``."""
     if not args.bundle:
-        from eventad.benchmarks.async_runtime import random_init_bundle
+        from eventad.benchmarks.fixtures import random_init_bundle
 
         args.bundle = str(random_init_bundle(args.config, tmp))
     b = load_bundle(args.bundle)
     if not args.clip:
-        from eventad.benchmarks.async_runtime import simulate
+        from eventad.benchmarks.fixtures import simulated_clip
 
         cfg = b.config
-        args.clip = str(simulate(0, tmp / "clip", cfg.sensor.width, cfg.sensor.height))
+        args.clip = str(
+            simulated_clip(tmp / "clip", width=cfg.sensor.width, height=cfg.sensor.height)
+        )
     clip = read_clip(args.clip)
     backend = OnnxBackend(b)
     if args.mode == "async":

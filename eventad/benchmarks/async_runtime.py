@@ -1,33 +1,12 @@
 """Measurements of the asynchronous runtime (what `eventad bench async` reports; the fields are
 documented in eventad/commands/bench_async.py): throughput and per-stage times, thread scaling,
-incremental vs recompute, MACs per event, overload, detection delays, and the fixtures they run
-on (a random-init bundle, a simulated rush-out clip). Imported by the command, tests and bench/.
+incremental vs recompute, MACs per event, overload and detection delays (their inputs, when the
+user gives none: eventad/benchmarks/fixtures.py). Imported by the command, tests and bench/.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
-
-def random_init_bundle(config: str, tmp: Path) -> Path:
-    """Export a built-in config from seeded random init (seed 0) to ``tmp/bundle-<config>``."""
-    from eventad.export.exporter import export_bundle
-    from eventad.runtime.core.config import load_config
-
-    out = tmp / f"bundle-{config}"
-    export_bundle(load_config(config), out, seed=0)
-    return out
-
-
 # --------------------------------------------------------------------------- measurements
-
-
-def simulate(seed: int, out, width: int = 320, height: int = 240):
-    """Write a simulated rush-out clip (3 s, 20 fps, ``width`` x ``height``); its folder."""
-    from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
-
-    opts = ClipOptions(scenario="rush-out", seed=seed, width=width, height=height)
-    return write_clip(simulate_clip(opts), out)
 
 
 def host_peak_gmacs(n: int = 2048, repeats: int = 5) -> float:

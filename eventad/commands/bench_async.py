@@ -91,7 +91,8 @@ def run(args: argparse.Namespace) -> dict:
     import tempfile
     from pathlib import Path
 
-    from eventad.benchmarks.async_runtime import random_init_bundle, run_all, simulate
+    from eventad.benchmarks.async_runtime import run_all
+    from eventad.benchmarks.fixtures import random_init_bundle, simulated_clip
     from eventad.runtime.core.errors import InputError
 
     configs = [c for c in args.configs.split(",") if c]
@@ -113,11 +114,13 @@ def run(args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory(prefix="eventad-bench-") as tmp:
         tmp = Path(tmp)
         bundles = {c: Path(given[c]) if c in given else random_init_bundle(c, tmp) for c in configs}
-        clip_dirs = {s: simulate(s, tmp / f"rush-out-{s}") for s in sorted(set(seeds) | {0})}
+        clip_dirs = {
+            s: simulated_clip(tmp / f"rush-out-{s}", seed=s) for s in sorted(set(seeds) | {0})
+        }
         result = run_all(
             bundles,
             clip_dirs,
-            simulate_at=lambda w, h: simulate(0, tmp / f"rush-out-0-{w}x{h}", w, h),
+            simulate_at=lambda w, h: simulated_clip(tmp / f"rush-out-0-{w}x{h}", width=w, height=h),
             stream_s=args.stream_s,
             single_events=args.single_events,
             overload_s=overload_s,

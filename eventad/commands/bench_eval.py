@@ -71,7 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _dataset(work: Path, n: int, frames: int, log) -> Path:
     """``n`` clips in one split "test" of a dataset folder (made once)."""
-    from eventad.sim import writer
+    from eventad.benchmarks.fixtures import simulated_clip
 
     root = work / f"ds-{n}x{frames}"
     if (root / "dataset.json").is_file():
@@ -82,8 +82,7 @@ def _dataset(work: Path, n: int, frames: int, log) -> Path:
         rel = f"test/{i:03d}-{scenario}"
         if not (root / rel / "clip.json").is_file():
             log(f"simulating clip {i + 1}/{n} ({scenario}) ...")
-            opts = writer.ClipOptions(scenario, i, n_frames=frames, fps=20.0)
-            writer.write_clip(writer.simulate_clip(opts), root / rel, overwrite=True)
+        simulated_clip(root / rel, scenario=scenario, seed=i, n_frames=frames, fps=20.0)
         rels.append(rel)
     (root / "dataset.json").write_text(
         json.dumps({"format": "eventad-dataset", "format_version": 1, "splits": {"test": rels}})
@@ -92,14 +91,11 @@ def _dataset(work: Path, n: int, frames: int, log) -> Path:
 
 
 def _bundle(work: Path, log) -> Path:
-    out = work / "tiny-bundle"
-    if not (out / "manifest.json").is_file():
-        from eventad.export.exporter import export_bundle
-        from eventad.runtime.core.config import load_config
+    from eventad.benchmarks.fixtures import random_init_bundle
 
+    if not (work / "bundle-tiny" / "manifest.json").is_file():
         log("exporting a random-init tiny bundle ...")
-        export_bundle(load_config("tiny"), out, seed=0)
-    return out
+    return random_init_bundle("tiny", work)
 
 
 @dataclass(frozen=True)

@@ -41,14 +41,12 @@ HELP = "fp32 vs int8 (TensorRT-form file, CPU rewrite, uint8) times of cnn, head
 
 def _clip_for(work: Path, width: int, height: int, log) -> Path:
     """One simulated rush-out clip (seed 0, 30 frames) at the config's sensor size, made once."""
-    from eventad.sim import writer
+    from eventad.benchmarks.fixtures import simulated_clip
 
     clip_dir = work / f"clip-rush-out-0-{width}x{height}"
     if not (clip_dir / "clip.json").is_file():
         log(f"simulating a {width}x{height} rush-out clip ...")
-        opts = writer.ClipOptions("rush-out", 0, n_frames=30, width=width, height=height)
-        writer.write_clip(writer.simulate_clip(opts), clip_dir, overwrite=True)
-    return clip_dir
+    return simulated_clip(clip_dir, n_frames=30, width=width, height=height)
 
 
 def _same_across_threads(path: Path, feeds: list, providers) -> bool:
@@ -157,7 +155,7 @@ def bench_config(
     providers=None,
 ) -> dict:
     """One config: export, calibrate, build s8/u8, race every component (see the module doc)."""
-    from eventad.export.exporter import export_bundle
+    from eventad.benchmarks.fixtures import random_init_bundle
     from eventad.quantize.builder import Int8Builder
     from eventad.quantize.calibration import ClipSlice, record
     from eventad.quantize.options import QuantOptions
@@ -167,11 +165,9 @@ def bench_config(
     from eventad.runtime.onnx.sessions import create_session, session_info
 
     cfg = load_config(name)
-    fp32_dir = work / f"{name}-fp32"
-    if not (fp32_dir / "manifest.json").is_file():
+    if not (work / f"bundle-{name}" / "manifest.json").is_file():
         log(f"[{name}] exporting a random-init bundle ...")
-        export_bundle(cfg, fp32_dir, seed=0, overwrite=True)
-    fp32 = load_bundle(fp32_dir)
+    fp32 = load_bundle(random_init_bundle(name, work))
     clip = read_clip(_clip_for(work, cfg.sensor.width, cfg.sensor.height, log))
     n = len(clip.frame_times_us)
     sl = ClipSlice(clip, (n - frames) // 2, frames)
