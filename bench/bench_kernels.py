@@ -324,7 +324,7 @@ def _old_graph_code():
 
 
 def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
-    from eventad.benchmarks.async_runtime import _random_maps
+    from eventad.benchmarks.async_runtime import random_maps
     from eventad.runtime.graph import network as gnn
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
@@ -333,7 +333,7 @@ def bench_batch(bundle: str, clip_dir: str, repeats: int) -> dict:
     ev = read_clip(clip_dir).events
     t_mid = int(ev["t"][0] + (int(ev["t"][-1]) - int(ev["t"][0])) // 2)
     w = ev[(ev["t"] > t_mid - net.time_window_us) & (ev["t"] <= t_mid)]
-    maps = _random_maps(net)
+    maps = random_maps(net)
     structure = net.structure(w)
     new = {k: getattr(gnn, k) for k in ("edge_terms", "spline_conv")}
     old = _old_graph_code()

@@ -26,8 +26,8 @@ def main(argv: list[str]) -> int:
     ev = read_clip(argv[1]).events
     t_start, window, step = int(ev["t"][0] + 1_100_000), 1_000_000, 50_000
     gnn = IncrementalGNN(net, window)
-    gnn.set_frame(ba._random_maps(net))
-    ba._feed(gnn, ev, t_start - window - 1, t_start, step)
+    gnn.set_frame(ba.random_maps(net))
+    ba.feed_updates(gnn, ev, t_start - window - 1, t_start, step)
     lo, hi = np.searchsorted(ev["t"], [t_start, t_start + step], side="right")
     batch = ev[lo:hi]
     runs = {}

@@ -17,7 +17,7 @@ import time
 
 
 def main(argv: list[str]) -> int:
-    from eventad.benchmarks.async_runtime import _random_maps
+    from eventad.benchmarks.async_runtime import random_maps
     from eventad.runtime.core import threads
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
@@ -27,7 +27,7 @@ def main(argv: list[str]) -> int:
     rows = int(argv[2]) if len(argv) > 2 else 7
     t_mid = int(ev["t"][0] + (int(ev["t"][-1]) - int(ev["t"][0])) // 2)
     w = ev[(ev["t"] > t_mid - net.time_window_us) & (ev["t"] <= t_mid)]
-    maps, structure = _random_maps(net), net.structure(w)
+    maps, structure = random_maps(net), net.structure(w)
     for k in (1, 2, 1, 2):
         with threads.use_threads(k):
             net.run(w, maps, structure)  # warm

@@ -54,7 +54,7 @@ def lut_kernel_isolated(
     return e * c_in * c_out / best / 1e9
 
 
-def _random_maps(net, seed: int = 0):
+def random_maps(net, seed: int = 0):
     """Fusion maps with the bundle's channel counts (values do not change the work)."""
     import numpy as np
 
@@ -70,7 +70,7 @@ def _random_maps(net, seed: int = 0):
     ]
 
 
-def _feed(gnn, events, t0: int, t1: int, step_us: int, record: list | None = None) -> float:
+def feed_updates(gnn, events, t0: int, t1: int, step_us: int, record: list | None = None) -> float:
     """Update ``gnn`` with the events of (t0, t1] in steps of ``step_us``; wall seconds."""
     import time
 
@@ -111,8 +111,8 @@ def throughput(
     live = upto - np.searchsorted(t, ticks - window_us, side="right")
     need = 2 * int(live.max() + np.diff(upto).max(initial=0))
     gnn = IncrementalGNN(net, window_us, capacity=max(4096, 1 << max(need - 1, 1).bit_length()))
-    gnn.set_frame(_random_maps(net))
-    _feed(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
+    gnn.set_frame(random_maps(net))
+    feed_updates(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
     convs = [c for pair in gnn.convs for c in pair]
     sec0 = {c.key: c.seconds for c in convs}
     mac0 = gnn.macs.copy()
@@ -120,7 +120,7 @@ def throughput(
     # exclusive parts of an update, timed by the runtime itself (network.UPDATE_PARTS); the
     # spline kernels are taken out of stage0 / stages1_4 below
     gnn.timer = StageTimer(UPDATE_PARTS)
-    wall = _feed(gnn, events, t_start, t_start + stream_us, micro_us, rec)
+    wall = feed_updates(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     gnn.timer, parts = None, gnn.timer.seconds
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
@@ -235,10 +235,10 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
     from eventad.runtime.incremental.reference import IncrementalGNN, batch_macs
 
     window = 1_000_000
-    maps = _random_maps(net)
+    maps = random_maps(net)
     gnn = IncrementalGNN(net, window)
     gnn.set_frame(maps)
-    _feed(gnn, events, t_start - window - 1, t_start, 50_000)
+    feed_updates(gnn, events, t_start - window - 1, t_start, 50_000)
     # the same 50 ms as 10 micro-batches of 5 ms, read once at 50 ms (a 50 ms head tick):
     # lazy (stages 1..4 computed at the read) and eager (every stage at every micro-batch),
     # each from a copy of the filled window (one copy at a time: 0.7 GB for tiny)
@@ -247,14 +247,14 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
         g2 = copy.deepcopy(gnn)
         g2.lazy = lazy
         rec2: list = []
-        t2 = _feed(g2, events, t_start, t_start + 50_000, 5_000, rec2)
+        t2 = feed_updates(g2, events, t_start, t_start + 50_000, 5_000, rec2)
         t0 = time.perf_counter()
         fl = g2.flush()
         t2 += time.perf_counter() - t0
         variants[name] = (sum(r[2] for r in rec2) + (fl.macs.total() if fl else 0), t2)
         del g2
     rec: list = []
-    t_inc = _feed(gnn, events, t_start, t_start + 50_000, 50_000, rec)
+    t_inc = feed_updates(gnn, events, t_start, t_start + 50_000, 50_000, rec)
     m_inc = rec[0][2]
     win = gnn.graph.window_events()
     fresh = IncrementalGNN(net, window)
@@ -312,8 +312,8 @@ def single_event_macs(
     j = int(np.searchsorted(events["t"], t_start, side="right"))
     span = int(events["t"][min(j + count, events.size - 1)] - t_start) + 1
     gnn = IncrementalGNN(net, window_us if expiry else window_us + span)
-    gnn.set_frame(_random_maps(net))
-    _feed(gnn, events, t_start - window_us, t_start, 5_000)
+    gnn.set_frame(random_maps(net))
+    feed_updates(gnn, events, t_start - window_us, t_start, 5_000)
     macs, lat, per_stage = [], [], {}
     for ev in events[j : j + count]:
         one = np.array([ev])
@@ -361,7 +361,7 @@ def _overload_child(bundle: str, rate: float, stream_s: float, queue: int, cap: 
     net = b.graph_network()
     cfg = b.config
     gnn = IncrementalGNN(net, cfg.graph.window_us)
-    gnn.set_frame(_random_maps(net))
+    gnn.set_frame(random_maps(net))
     warm = SyntheticStream(50_000, 20_000, cfg.sensor.width, cfg.sensor.height, seed=9)
     run_realtime(warm, IncrementalGNN(net, cfg.graph.window_us), RealtimeOptions())  # compile
     rss0 = _peak_rss_mb()
