@@ -18,15 +18,16 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from eventad.runtime.core.host import integer_form
+from eventad.runtime.core.host import host_cpu, integer_form
 
 REPORT_JSON = "quant_report.json"
 REPORT_MD = "quant_report.md"
-CPU_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8", "avx512f", "avx2")
 
 
 def cpu_features() -> dict[str, Any]:
-    """CPU model and int8-relevant flags from ``lscpu`` (else /proc/cpuinfo)."""
+    """CPU model from ``lscpu`` (else /proc/cpuinfo); int8-relevant flags and the onnxruntime
+    integer form from runtime/core/host.py (LLVM's view of the host, the one place that decides
+    the int8 paths)."""
     text, source = "", None
     if shutil.which("lscpu"):
         try:
@@ -39,13 +40,17 @@ def cpu_features() -> dict[str, Any]:
     if not text and Path("/proc/cpuinfo").is_file():
         text, source = Path("/proc/cpuinfo").read_text(errors="replace"), "/proc/cpuinfo"
     model = re.search(r"^(?:Model name|model name)\s*:\s*(.+)$", text, re.M)
-    flags_line = re.search(r"^(?:Flags|flags)\s*:\s*(.+)$", text, re.M)
-    flags = set(flags_line.group(1).split()) if flags_line else set()
+    cpu = host_cpu()
     out: dict[str, Any] = {"model": model.group(1).strip() if model else None, "source": source}
-    out.update({f: f in flags for f in CPU_FLAGS})
-    out["vnni"] = bool(out["avx512_vnni"] or out["avx_vnni"])
-    # onnxruntime's integer form on this host (runtime/core/host.py: u8u8 where u8s8 saturates)
-    out["integer_form"] = integer_form()
+    out.update(
+        avx512_vnni=cpu.avx512vnni,
+        avx_vnni=cpu.avxvnni,
+        amx_int8=cpu.amx_int8,
+        avx512f=cpu.avx512f,
+        avx2=cpu.avx2,
+    )
+    out["vnni"] = cpu.vnni
+    out["integer_form"] = integer_form()  # u8u8 where onnxruntime's u8s8 saturates
     return out
 
 
@@ -147,7 +152,8 @@ def format_markdown(r: Mapping[str, Any]) -> str:
     lines += [
         "",
         f"CPU: {cpu['model']}; AVX-512 VNNI: {'yes' if cpu['avx512_vnni'] else 'no'}, "
-        f"AVX-VNNI: {'yes' if cpu['avx_vnni'] else 'no'} (from {cpu['source']}); "
+        f"AVX-VNNI: {'yes' if cpu['avx_vnni'] else 'no'} (LLVM host features; model from "
+        f"{cpu['source']}); "
         f"onnxruntime integer form: {cpu.get('integer_form', 'u8s8')}.",
         "",
     ]

@@ -60,17 +60,6 @@ class HostCPU:
         """The exact and fastest onnxruntime integer form here (module doc)."""
         return "u8u8" if self.is_x86 and not self.vnni else "u8s8"
 
-    def as_dict(self) -> dict:
-        return {
-            "arch": self.arch,
-            "cpu_name": self.cpu_name,
-            **{
-                k: getattr(self, k)
-                for k in ("avx2", "avx512f", "avx512vnni", "avxvnni", "amx_int8", "neon", "dotprod")
-            },
-            "integer_form": integer_form(),
-        }
-
 
 @functools.cache
 def host_cpu() -> HostCPU:

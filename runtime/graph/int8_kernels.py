@@ -39,6 +39,7 @@ from numba.core import cgutils, types
 from numba.extending import intrinsic, models, register_model
 
 from eventad.runtime.core import threads
+from eventad.runtime.core.host import host_cpu
 from eventad.runtime.graph import message_kernels as kernels
 
 LANES = 16  # int32 lanes of one accumulator (a 512-bit vector)
@@ -179,15 +180,11 @@ def _vsubload(typingctx, acc, arr, offset):
 
 
 def _host_has_vnni() -> bool:
-    """avx512vnni on this host, and numba compiling for this host (no NUMBA_CPU_NAME)."""
-    import llvmlite.binding as llvm
-
+    """avx512vnni on this host (`host.host_cpu`), and numba compiling for this host (no
+    NUMBA_CPU_NAME / NUMBA_CPU_FEATURES)."""
     if numba.config.CPU_NAME or numba.config.CPU_FEATURES:
         return False
-    try:
-        return bool(llvm.get_host_cpu_features().get("avx512vnni"))
-    except RuntimeError:  # features unknown
-        return False
+    return host_cpu().avx512vnni
 
 
 HAS_VNNI = _host_has_vnni()

@@ -240,7 +240,7 @@ class IntegerMatmul:
     def _run(self, a: np.ndarray, b: np.ndarray, zero_point: int) -> np.ndarray:
         feeds = {"A": a, "B": b, "a_zero_point": np.array(zero_point, np.uint8)}
         if self.form == "u8u8":  # the same integers: (b + 128) - 128
-            feeds["B"] = (b.view(np.uint8) ^ np.uint8(SYMMETRIC_ZERO_POINT)).astype(np.uint8)
+            feeds["B"] = b.view(np.uint8) ^ np.uint8(SYMMETRIC_ZERO_POINT)  # a new array
             feeds["b_zero_point"] = np.array(SYMMETRIC_ZERO_POINT, np.uint8)
         return self._session.run(None, feeds)[0]
 
