@@ -115,10 +115,11 @@ def throughput(
     feed_updates(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
     convs = [c for pair in gnn.convs for c in pair]
     sec0 = {c.key: c.seconds for c in convs}
+    search0 = gnn.graph.search_seconds
     mac0 = gnn.macs.copy()
     rec: list = []
     # exclusive parts of an update, timed by the runtime itself (network.UPDATE_PARTS); the
-    # spline kernels are taken out of stage0 / stages1_4 below
+    # search is taken out of graph_build, the spline kernels out of stage0 / stages1_4 below
     gnn.timer = StageTimer(UPDATE_PARTS)
     wall = feed_updates(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     gnn.timer, parts = None, gnn.timer.seconds
@@ -129,6 +130,9 @@ def throughput(
         stage = c.key.split(".")[0]
         spline[stage] = spline.get(stage, 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
     stage_ms = {k: 1e3 * v / ups for k, v in parts.items()}
+    # the tiled neighbour search (parallel over column tiles) out of graph_build
+    stage_ms["graph_build.search"] = 1e3 * (gnn.graph.search_seconds - search0) / ups
+    stage_ms["graph_build"] -= stage_ms["graph_build.search"]
     first = net.stages[0].name
     if "stage0" in stage_ms:
         stage_ms["stage0"] -= spline.get(first, 0.0)
@@ -181,31 +185,112 @@ def _digest(gnn) -> str:
     return h.hexdigest()
 
 
+PREDICT_CORES = (4, 8, 12)  # Amdahl predictions: 12 = AGX Orin's Cortex-A78AE cores
+
+
+def amdahl(p: float, n: float) -> float:
+    """Speedup on n cores of work whose share p runs in parallel: 1 / ((1 - p) + p / n)."""
+    return 1.0 / ((1.0 - p) + p / n)
+
+
+def fit_fraction(t1: float, tn: float, n: float) -> float:
+    """Amdahl's p through one point: t_n / t_1 = (1 - p) + p / n, clipped to [0, 1] (0 for
+    n <= 1 or no time)."""
+    if n <= 1 or t1 <= 0:
+        return 0.0
+    return max(0.0, min(1.0, (1 - tn / t1) / (1 - 1 / n)))
+
+
+def _median(values: list[float]) -> float:
+    import statistics
+
+    return float(statistics.median(values))
+
+
+def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> dict:
+    """Per part of an update (``stage_ms`` keys): its serial (1 thread) and parallel (n
+    threads) ms, speedup and fitted share p; the whole update's p fitted from the parts
+    (sum of serial-time-weighted part shares, = the total's fit without clipping), the same
+    with the host's measured parallel speedup as the core count (``host_speedup``: what n
+    threads are worth here), and Amdahl's predictions at PREDICT_CORES."""
+    parts = [k for k in serial if k not in ("total", "other")]
+    t1 = sum(serial[k] for k in parts)
+    stages = {}
+    p_fit = p_host = 0.0
+    n_eff = host_speedup if host_speedup > 1.05 else None
+    for k in parts:
+        a, b = serial[k], parallel.get(k, 0.0)
+        pk = fit_fraction(a, b, n)
+        ph = fit_fraction(a, b, n_eff) if n_eff else pk
+        stages[k] = {
+            "serial_ms": a,
+            "parallel_ms": b,
+            "speedup": a / b if b > 0 else None,
+            "parallel_fraction": pk,
+        }
+        if t1 > 0:
+            p_fit += a / t1 * pk
+            p_host += a / t1 * ph
+    return {
+        "threads": n,
+        "stages": stages,
+        "serial_ms": serial.get("total", 0.0),
+        "parallel_ms": parallel.get("total", 0.0),
+        "parallel_fraction": p_fit,
+        "host_parallel_speedup": host_speedup,
+        "parallel_fraction_host_normalised": p_host,
+        "predicted_speedup": {str(c): amdahl(p_fit, c) for c in PREDICT_CORES},
+        "predicted_speedup_host_normalised": {str(c): amdahl(p_host, c) for c in PREDICT_CORES},
+    }
+
+
 def thread_scaling(
-    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int
+    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int, repeats: int = 1
 ) -> dict:
-    """``throughput`` at 1 thread and at every core (numba kernels), the outputs compared
-    bitwise, and Amdahl's model from the two: parallel fraction p = (1 - t_n/t_1) / (1 - 1/n),
-    speedup(k) = 1 / ((1 - p) + p / k), for k = 12 (AGX Orin's Cortex-A78AE cores)."""
+    """``throughput`` at 1 thread and at every core (numba kernels), alternating ``repeats``
+    times (medians), the outputs compared bitwise, and Amdahl's model: from the totals,
+    parallel fraction p = (1 - t_n/t_1) / (1 - 1/n), speedup(k) = 1 / ((1 - p) + p / k); and
+    from the parts of an update (`stage_scaling`), with the host's parallel speedup measured
+    in the same run."""
+    from eventad.benchmarks import parallel_probe
     from eventad.runtime.core import threads as graph_threads
 
     n_max = graph_threads.max_threads()
     threads = sorted({1, n_max})
+    all_runs: dict[str, list[dict]] = {str(k): [] for k in threads}
+    for _ in range(max(1, int(repeats))):
+        for k in threads:
+            with graph_threads.use_threads(k):
+                all_runs[str(k)].append(
+                    throughput(net, events, window_us, micro_us, t_start, stream_us)
+                )
     runs = {}
-    for k in threads:
-        with graph_threads.use_threads(k):
-            runs[str(k)] = throughput(net, events, window_us, micro_us, t_start, stream_us)
-    digests = {r["output_digest"] for r in runs.values()}
-    model = {"threads_measured": threads}
+    for k, rs in all_runs.items():  # the run of median events/s, with median stage times
+        order = sorted(rs, key=lambda r: r["events_per_s"])
+        med = dict(order[len(order) // 2])
+        med["stage_ms"] = {
+            key: _median([r["stage_ms"][key] for r in rs]) for key in rs[0]["stage_ms"]
+        }
+        med["events_per_s_repeats"] = [r["events_per_s"] for r in rs]
+        runs[k] = med
+    digests = {r["output_digest"] for rs in all_runs.values() for r in rs}
+    model: dict = {"threads_measured": threads, "repeats": max(1, int(repeats))}
     if n_max > 1:
         t1 = runs["1"]["wall_s"] / max(runs["1"]["events"], 1)
         tn = runs[str(n_max)]["wall_s"] / max(runs[str(n_max)]["events"], 1)
-        p = max(0.0, min(1.0, (1 - tn / t1) / (1 - 1 / n_max)))
+        p = fit_fraction(t1, tn, n_max)
         model.update(
             parallel_fraction=p,
             speedup_measured=t1 / tn,
-            speedup_12_cores=1 / ((1 - p) + p / 12),
-            events_per_s_12_cores_host_clock=runs["1"]["events_per_s"] / ((1 - p) + p / 12),
+            speedup_12_cores=amdahl(p, 12),
+            predicted_speedup={str(c): amdahl(p, c) for c in PREDICT_CORES},
+            events_per_s_12_cores_host_clock=runs["1"]["events_per_s"] * amdahl(p, 12),
+        )
+        model["stages"] = stage_scaling(
+            runs["1"]["stage_ms"],
+            runs[str(n_max)]["stage_ms"],
+            n_max,
+            parallel_probe.host_parallel_speedup(n_max),
         )
     return {"threads": threads, "runs": runs, "identical": len(digests) == 1, "model": model}
 
@@ -530,6 +615,12 @@ def detection(
     return out
 
 
+def _ratio(runs: dict, n_max: str) -> float:
+    """events/s at every core over 1 thread (1.0 with one core)."""
+    one = runs["1"]["events_per_s"]
+    return runs[n_max]["events_per_s"] / one if one else 0.0
+
+
 def run_all(
     bundles: dict,
     clip_dirs: dict,
@@ -541,6 +632,7 @@ def run_all(
     batch_runtime: bool,
     graph: bool = True,
     simulate_at=None,
+    repeats: int = 3,
 ) -> dict:
     """Every measurement above; the JSON result.
 
@@ -602,9 +694,12 @@ def run_all(
         stream_us = int(stream_s * 1e6)
         sm = stream_at(b.config.sensor.width, b.config.sensor.height)
         ev, t_mid, const, local = sm["events"], sm["t_mid"], sm["const"], sm["local"]
-        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us)
-        runs = {f"{m}ms": throughput(net, ev, window, m * 1000, t_mid, stream_us) for m in (1, 5)}
-        runs["50ms"] = by_threads["runs"][str(max(by_threads["threads"]))]
+        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us, repeats)
+        by_threads_5 = thread_scaling(net, ev, window, 5_000, t_mid, stream_us, repeats)
+        n_max = str(max(by_threads["threads"]))
+        runs = {"1ms": throughput(net, ev, window, 1_000, t_mid, stream_us)}
+        runs["5ms"] = by_threads_5["runs"][n_max]
+        runs["50ms"] = by_threads["runs"][n_max]
         r5 = runs["5ms"]
         c = {
             "stream": sm["info"],
@@ -614,9 +709,19 @@ def run_all(
             "events_per_s_by_threads": {
                 k: v["events_per_s"] for k, v in by_threads["runs"].items()
             },
-            "identical_across_threads": by_threads["identical"],
+            "events_per_s_by_threads_5ms": {
+                k: v["events_per_s"] for k, v in by_threads_5["runs"].items()
+            },
+            "thread_speedup": {
+                "50ms": _ratio(by_threads["runs"], n_max),
+                "5ms": _ratio(by_threads_5["runs"], n_max),
+            },
+            "identical_across_threads": by_threads["identical"] and by_threads_5["identical"],
             "scaling_model": by_threads["model"],
+            "scaling_model_5ms": by_threads_5["model"],
             "stage_ms": runs["50ms"]["stage_ms"],
+            "stage_ms_by_threads": {k: v["stage_ms"] for k, v in by_threads["runs"].items()},
+            "stage_ms_5ms_by_threads": {k: v["stage_ms"] for k, v in by_threads_5["runs"].items()},
             "events_per_s_by_micro_batch": {k: v["events_per_s"] for k, v in runs.items()},
             "batch_latency_ms": r5["latency_ms"],
             "throughput_runs": runs,

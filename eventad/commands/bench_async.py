@@ -7,11 +7,20 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
 
 * ``events_per_s``: events processed per wall second at full speed into the config's window at
   50 ms micro-batches on every core; ``events_per_s_by_threads`` {"1", "<cores>"} the same at 1
-  thread and at every core (``identical_across_threads``: the outputs' SHA-256 agree;
-  ``scaling_model``: Amdahl's law fitted to the two, projected to 12 cores); ``stage_ms``: mean
-  ms per 50 ms update by part (graph build, row insertion, stage-0 and pool-1 bookkeeping,
-  pooled stages, the spline kernels of each stage, the rest; timed by the runtime itself:
-  ``IncrementalGNN.timer``, a ``StageTimer`` over ``UPDATE_PARTS``); ``events_per_s_by_micro_batch``
+  thread and at every core, ``events_per_s_by_threads_5ms`` at 5 ms micro-batches, each the
+  median of ``--repeats`` alternating runs (``thread_speedup`` {"50ms", "5ms"}: their ratio;
+  ``identical_across_threads``: the outputs' SHA-256 agree in every run);
+  ``scaling_model`` / ``scaling_model_5ms``: Amdahl's law fitted to the totals
+  (``parallel_fraction``, ``predicted_speedup`` at 4, 8, 12 cores) and, under ``stages``, per
+  part of an update its serial (1 thread) and parallel ms, speedup and share p, the update's p
+  fitted from the parts, the host's own parallel speedup on an ideal kernel in the same run
+  (``host_parallel_speedup``: a shared machine gives less than its core count), p with that
+  speedup as the core count (``parallel_fraction_host_normalised``) and the predictions of
+  both; ``stage_ms``: mean ms per 50 ms update by part (graph build, its tiled neighbour search
+  ``graph_build.search``, row insertion, stage-0 and pool-1 bookkeeping, pooled stages, the
+  spline kernels of each stage, the rest; timed by the runtime itself:
+  ``IncrementalGNN.timer``, a ``StageTimer`` over ``UPDATE_PARTS``), ``stage_ms_by_threads`` /
+  ``stage_ms_5ms_by_threads`` the same per thread count; ``events_per_s_by_micro_batch``
   at 1, 5, 50 ms; ``batch_latency_ms`` {p50, p99}: time of one 5 ms micro-batch update;
 * ``incremental_vs_recompute``: a 1 s window, then one 50 ms micro-batch (with the expiry it
   causes): cost of the incremental update vs a from-scratch pass over the new window, in MACs
@@ -60,6 +69,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=0.5,
         help="stream seconds per throughput run (default 0.5)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="alternating 1-thread / all-core throughput runs per micro-batch size; medians "
+        "(default 3)",
     )
     p.add_argument(
         "--single-events",
@@ -127,6 +143,7 @@ def run(args: argparse.Namespace) -> dict:
             seeds=seeds,
             batch_runtime=not args.skip_batch_runtime,
             graph="graph" in parts,
+            repeats=max(1, args.repeats),
         )
     result["kind"] = "async"
     result["load_average"] = list(os.getloadavg())
@@ -155,20 +172,22 @@ def format_human(r: dict) -> str:
             f"{c['macs_per_event']['single_event_mean']:9.0f} "
             f"{c['achieved_gmacs_per_s']:7.2f} {100 * c['lut_fraction_of_peak']:6.1f}%"
         )
-        bt = c.get("events_per_s_by_threads", {})
-        model = c.get("scaling_model", {})
-        if bt:
-            lines.append(
-                "        50 ms by threads: "
-                + ", ".join(f"{k}: {v:.0f} ev/s" for k, v in bt.items())
-                + f" (identical: {c.get('identical_across_threads')}"
-                + (
-                    f"; Amdahl p {model['parallel_fraction']:.2f} -> "
-                    f"{model['speedup_12_cores']:.1f}x on 12 cores)"
-                    if "parallel_fraction" in model
-                    else ")"
+        for label, key, mkey in (
+            ("50 ms", "events_per_s_by_threads", "scaling_model"),
+            (" 5 ms", "events_per_s_by_threads_5ms", "scaling_model_5ms"),
+        ):
+            bt, model = c.get(key, {}), c.get(mkey, {})
+            if bt:
+                lines.append(f"        {label} by threads: " + _scaling_line(bt, model))
+            st = model.get("stages")
+            if st and label == "50 ms":
+                lines.append(
+                    "        ms per 50 ms update, serial / parallel: "
+                    + ", ".join(
+                        f"{k} {v['serial_ms']:.1f}/{v['parallel_ms']:.1f}"
+                        for k, v in st["stages"].items()
+                    )
                 )
-            )
         sm = c.get("stage_ms")
         if sm:
             lines.append(
@@ -187,6 +206,25 @@ def format_human(r: dict) -> str:
             )
     lines.append("inc/rec*: MAC ratio at a constant 0.5 Mev/s; MAC/ev: one event alone (DAGr)")
     return "\n".join(lines + [_format_detection(r)])
+
+
+def _scaling_line(by_threads: dict, model: dict) -> str:
+    """events/s per thread count, their ratio and the Amdahl fit (fraction, predictions)."""
+    out = ", ".join(f"{k}: {v:.0f} ev/s" for k, v in by_threads.items())
+    ks = sorted(by_threads, key=int)
+    if len(ks) > 1 and by_threads[ks[0]]:
+        out += f" ({by_threads[ks[-1]] / by_threads[ks[0]]:.2f}x)"
+    st = model.get("stages")
+    if st:
+        pred = st["predicted_speedup_host_normalised"]
+        out += (
+            f"; Amdahl p {st['parallel_fraction']:.2f} (host gave "
+            f"{st['host_parallel_speedup']:.2f}x on an ideal kernel; normalised p "
+            f"{st['parallel_fraction_host_normalised']:.2f} -> "
+            + ", ".join(f"{k} cores {v:.2f}x" for k, v in pred.items())
+            + ")"
+        )
+    return out
 
 
 def _format_detection(r: dict) -> str:

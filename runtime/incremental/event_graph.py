@@ -38,10 +38,12 @@ One difference from `build_event_graph` on the live window, tested:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from eventad.runtime.core import threads
 from eventad.runtime.core.errors import InputError
 from eventad.runtime.core.events import EVENT_DTYPE, check_time_order
 from eventad.runtime.graph.event_graph import (
@@ -49,9 +51,19 @@ from eventad.runtime.graph.event_graph import (
     GraphParams,
     check_events,
     replay_search,
-    search_insert_t,
     spiral_offsets,
 )
+from eventad.runtime.graph.tiled_search import (
+    empty_rings,
+    search_tiles,
+    search_tiles_serial,
+    tile_geometry,
+)
+
+#: new events below which the tiled search runs on the calling thread (same rows either way)
+PARALLEL_MIN_EVENTS = 2048
+#: column tiles of the search when none are given (results do not depend on the count)
+DEFAULT_TILES = 8
 
 
 class RowStore:
@@ -131,15 +143,18 @@ class IncrementalEventGraph:
     per-event columns in the same store so that they move together.
     """
 
-    def __init__(self, params: GraphParams, window_us: int, capacity: int = 4096) -> None:
+    def __init__(
+        self, params: GraphParams, window_us: int, capacity: int = 4096, tiles: int | None = None
+    ) -> None:
         if window_us <= 0:
             raise InputError("window_us", "", expected="> 0", got=window_us)
+        if tiles is not None and int(tiles) < 1:
+            raise InputError("tiles", "", expected=">= 1", got=tiles)
         self.params = params
         self.window_us = int(window_us)
         self.k = params.max_neighbors - 1
         self.per_pixel = params.ring_depth
         self._dxs, self._dys = spiral_offsets(params.radius_px)
-        self._no_cut = np.zeros(0, np.int64)  # causal insertion: no per-pixel lower bound
         self.store = RowStore(capacity)
         s = self.store
         s.add("x", (), np.int64)
@@ -148,14 +163,20 @@ class IncrementalEventGraph:
         s.add("p", (), np.int8)
         s.add("nbr", (max(self.k, 1),), np.int64, fill=-1)
         npix = params.width * params.height
-        self.fifo = np.full((npix, max(self.per_pixel, 1)), -1, dtype=np.int64)
-        self.fifo_ptr = np.zeros(npix, dtype=np.int64)
-        self.fifo_t = np.full(npix, T_NONE, dtype=np.int64)  # t of each pixel's newest event
+        # per-pixel rings of the search, one set per column tile with its halo of radius_px
+        # columns (runtime/graph/tiled_search.py); fifo_t: t of each pixel's newest event
+        self.tiles = tile_geometry(
+            params.width, DEFAULT_TILES if tiles is None else int(tiles), params.radius_px
+        )
+        self.fifo, self.fifo_ptr, self.fifo_t = empty_rings(
+            self.tiles, params.height, self.per_pixel
+        )
         # empty rings for the re-search after expiry (`replay_search` leaves them empty)
-        self._replay_ring = np.empty_like(self.fifo)
+        self._replay_ring = np.empty((npix, max(self.per_pixel, 1)), dtype=np.int64)
         self._replay_head = np.zeros(npix, dtype=np.int64)
         self._replay_t = np.full(npix, T_NONE, dtype=np.int64)
         self.researched_total = 0  # events searched again after expiry, since construction
+        self.search_seconds = 0.0  # wall time of the tiled search (benchmarks: stage_ms)
         self.lo = 0  # first live seq
         self.hi = 0  # next seq
         self.t_now: int | None = None
@@ -230,11 +251,17 @@ class IncrementalEventGraph:
         cols["p"][rows] = events["p"]
         cols["nbr"][rows] = -1
         if self.per_pixel > 0 and self.k > 0:
-            search_insert_t(
-                x, y, t, start, cols["t"], b, self.lo, self._no_cut, self.fifo, self.fifo_ptr,
-                self.fifo_t, p.width, p.height, self._dxs, self._dys, p.time_gate_us, self.k,
-                cols["nbr"][rows],
+            tg = self.tiles
+            search = search_tiles_serial
+            if n >= PARALLEL_MIN_EVENTS and tg.count > 1 and threads.apply() > 1:
+                search = search_tiles
+            t0 = time.perf_counter()
+            search(
+                x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr, self.fifo_t,
+                tg.x0, tg.x1, tg.lo, tg.hi, p.height, self._dxs, self._dys, p.time_gate_us,
+                self.k, cols["nbr"][rows],
             )  # fmt: skip
+            self.search_seconds += time.perf_counter() - t0
         self.hi = start + n
         return GraphDelta(
             (lo_old, self.lo), (start, self.hi), dropped, self.t_now, researched, old_nbr
