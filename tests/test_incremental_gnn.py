@@ -98,8 +98,9 @@ def _replay(
     frame_prob: float,
     check_every: int = 1,
     policy: str = "insertion",
+    tiles: int | None = None,
 ) -> int:
-    inc = IncrementalGNN(net, window_us, frame_policy=policy, capacity=64)
+    inc = IncrementalGNN(net, window_us, frame_policy=policy, capacity=64, tiles=tiles)
     frames: dict[int, list[np.ndarray]] = {}
     kept: list[np.ndarray] = []
     kept_stamps: list[np.ndarray] = []

@@ -533,6 +533,9 @@ def format_human(result: dict[str, Any]) -> str:
         "",
     ]
     lines += _wide_table(result, lvl) if result.get("wide") else _verdict_table(result, lvl)
+    from eventad.reporting.capacity import cpu_scaling_lines
+
+    lines += cpu_scaling_lines(result)
     ref = result["paper_reference"]
     lines += [
         "",

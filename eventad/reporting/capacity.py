@@ -228,3 +228,22 @@ def verdict_line(chip: ChipCapacity, level: str = "p99", limit: float = 1.0) -> 
         tail = amount(u[level]) if same else at(level)
         line = f"does not fit: {at('normal')} at normal load, {tail} at {level}"
     return line + ("" if limit == 1.0 else f" (limit {100 * limit:.3g} %)")
+
+
+def cpu_scaling_lines(report: dict[str, Any]) -> list[str]:
+    """What the runtime does on each chip's CPU cores (`eventad profile --json`'s rows with the
+    graph on the cpu): Amdahl's p and where it comes from, each chip's cores and speedup over
+    one core; one line per distinct p and source."""
+    groups: dict[tuple[float, str], list[str]] = {}
+    for row in report.get("chips", []):
+        sc = ((row.get("engines") or {}).get("cpu") or {}).get("scaling")
+        if not sc:
+            continue
+        label = f"{row['name']} {sc['speedup']:.2f}x one core on {sc['cores']} cores"
+        chips = groups.setdefault((float(sc["parallel_fraction"]), str(sc["source"])), [])
+        if label not in chips:
+            chips.append(label)
+    return [
+        f"cpu graph stage: Amdahl p = {p:g}: " + ", ".join(chips) + f"; p from {src}"
+        for (p, src), chips in groups.items()
+    ]

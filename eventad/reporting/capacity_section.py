@@ -12,6 +12,7 @@ from typing import Any
 from eventad.reporting.capacity import (
     ChipCapacity,
     capacity_rows,
+    cpu_scaling_lines,
     utilisation_limit,
     verdict_level,
     verdict_line,
@@ -63,6 +64,7 @@ def capacity_blocks(
     paper = [c for c in rows if c.paper]
     if chips:
         blocks.append(_table(chips, level, limit, "Chips and power modes"))
+        blocks += [Para(line) for line in cpu_scaling_lines(profile)]
     if paper:
         blocks.append(
             _table(

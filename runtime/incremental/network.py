@@ -435,7 +435,9 @@ class IncrementalGNN:
 
     ``update(events, t_now)`` inserts a time-sorted micro-batch (EVENT_DTYPE) and expires
     events with ``t <= t_now - window_us``; ``set_frame(maps)`` makes the 5 fusion maps of a
-    new RGB frame current. ``stage(i)`` returns stage i's nodes in batch order.
+    new RGB frame current. ``stage(i)`` returns stage i's nodes in batch order. ``tiles``: the
+    neighbour search's column tiles (runtime/graph/tiled_search.py; any count gives the same
+    bits, as does any thread count).
     """
 
     def __init__(
@@ -445,6 +447,7 @@ class IncrementalGNN:
         frame_policy: str = "insertion",
         capacity: int = 4096,
         lazy: bool = False,
+        tiles: int | None = None,
     ) -> None:
         if frame_policy not in FRAME_POLICIES:
             raise InputError(
@@ -478,6 +481,7 @@ class IncrementalGNN:
         self.frame_policy = frame_policy
         self.capacity = capacity
         self.lazy = bool(lazy)
+        self.tiles = tiles  # column tiles of the neighbour search (None: the graph's default)
         p = net.params
         self.width, self.height = p.width, p.height
         self.convs = [
@@ -498,7 +502,7 @@ class IncrementalGNN:
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
         net = self.net
-        self.graph = IncrementalEventGraph(net.params, self.window_us, self.capacity)
+        self.graph = IncrementalEventGraph(net.params, self.window_us, self.capacity, self.tiles)
         st0 = net.stages[0]
         ca, cb = self.convs[0]
         c_in0, c_out0 = st0.skip_weight.shape

@@ -1,0 +1,254 @@
+"""The asynchronous runtime gives the same bits at 1, 2 and 4 threads and any search tile count.
+
+The neighbour search runs over column tiles with halos (runtime/graph/tiled_search.py), the
+kernels over rows; every output row is written by one thread in one order. Checked here:
+
+* the tiled search against the causal brute force (tests/test_graph_builder.py) and against the
+  one-tile search, with expiry, for tile counts 1..W and 1, 2, 4 threads (parallel path forced);
+* the whole incremental state (every stage's positions, edges, features and hidden features)
+  after a stream of micro-batches, at every thread count and tile count, against 1 thread and
+  1 tile, bit for bit, and against the batch pass (tests/test_incremental_gnn.py `_replay`,
+  which runs the equality-to-batch property at these counts).
+
+4 threads need numba to allow them (``NUMBA_NUM_THREADS >= 4``, tests/test_numba_targets.py's
+child run sets it): below that the 4-thread cases run at the most numba allows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numba
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from eventad.runtime.core import threads
+from eventad.runtime.core.events import EVENT_DTYPE
+from eventad.runtime.graph.event_graph import GraphParams
+from eventad.runtime.graph.tiled_search import tile_geometry
+from eventad.runtime.incremental import event_graph as inc_graph
+from eventad.runtime.incremental.event_graph import IncrementalEventGraph
+from eventad.runtime.incremental.reference import IncrementalGNN
+from eventad.runtime.model.bundle import load_bundle
+from tests.conftest import random_events
+from tests.test_graph_builder import random_window, reference_graph
+
+THREADS = (1, 2, 4)
+
+
+@contextmanager
+def at_threads(n: int) -> Iterator[int]:
+    """The graph kernels at ``n`` threads (at most what numba allows in this process), the
+    process-wide setting restored afterwards; yields the count in effect."""
+    n = min(n, int(numba.config.NUMBA_NUM_THREADS))
+    saved, saved_numba = threads._THREADS, numba.get_num_threads()
+    try:
+        threads._THREADS = n  # above os.cpu_count() too: graph_threads would cap it
+        numba.set_num_threads(n)
+        yield n
+    finally:
+        threads._THREADS = saved
+        numba.set_num_threads(saved_numba)
+
+
+@pytest.fixture
+def parallel_always(monkeypatch):
+    """The parallel tiled search for every batch, however small (the default keeps small
+    batches on the calling thread)."""
+    monkeypatch.setattr(inc_graph, "PARALLEL_MIN_EVENTS", 0)
+
+
+def test_tile_geometry_covers_the_columns_once():
+    for width, tiles, halo in ((24, 1, 3), (24, 5, 2), (7, 20, 1), (320, 8, 4)):
+        g = tile_geometry(width, tiles, halo)
+        assert g.count == min(tiles, width)
+        assert g.x0[0] == 0 and g.x1[-1] == width
+        np.testing.assert_array_equal(g.x0[1:], g.x1[:-1])
+        assert np.all(g.x1 > g.x0)
+        np.testing.assert_array_equal(g.lo, np.maximum(g.x0 - halo, 0))
+        np.testing.assert_array_equal(g.hi, np.minimum(g.x1 + halo, width))
+    with pytest.raises(ValueError):
+        tile_geometry(10, 0, 1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(1, 400),
+    radius=st.integers(0, 3),
+    k=st.integers(1, 16),
+    fifo=st.integers(1, 8),
+    max_batch=st.sampled_from([1, 7, 60, 400]),
+    tiles=st.sampled_from([1, 2, 3, 5, 24]),
+    n_threads=st.sampled_from(THREADS),
+)
+def test_tiled_search_is_the_causal_search(seed, n, radius, k, fifo, max_batch, tiles, n_threads):
+    """No expiry: the edges of any tile count at any thread count are the causal brute force's
+    (order included)."""
+    rng = np.random.default_rng(seed)
+    w, h = 24, 18
+    x, y, t = random_window(rng, n, w, h, fifo)
+    p = GraphParams(w, h, radius, int(rng.integers(0, 12_000)), k, fifo)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["t"], ev["p"] = x, y, t, 1
+    saved = inc_graph.PARALLEL_MIN_EVENTS
+    inc_graph.PARALLEL_MIN_EVENTS = 0
+    try:
+        with at_threads(n_threads):
+            g = IncrementalEventGraph(p, window_us=10**9, tiles=tiles)
+            i = 0
+            while i < n:
+                b = int(rng.integers(1, max_batch + 1))
+                g.update(ev[i : i + b])
+                i += b
+    finally:
+        inc_graph.PARALLEL_MIN_EVENTS = saved
+    s, d = g.window_edges()
+    rs, rd = reference_graph(x, y, t, p, causal=True)
+    np.testing.assert_array_equal(s, rs)
+    np.testing.assert_array_equal(d, rd)
+
+
+def _lists(g: IncrementalEventGraph) -> np.ndarray:
+    return g.col("nbr").copy()
+
+
+def test_tiled_search_with_expiry_any_tiles_and_threads(parallel_always):
+    """A dense stream with expiry and re-search: the neighbour lists after every update are the
+    one-tile serial search's, for every tile count and thread count."""
+    rng = np.random.default_rng(3)
+    p = GraphParams(64, 48, 4, 10_000, 16, 128)
+    ev = random_events(rng, 3000, 64, 48, duration_us=60_000, clustered=True)
+    cuts = np.cumsum(rng.integers(1, 120, 80))
+    cuts = cuts[cuts < ev.size]
+
+    def run(tiles: int, n_threads: int) -> list[np.ndarray]:
+        out = []
+        with at_threads(n_threads):
+            g = IncrementalEventGraph(p, 15_000, capacity=256, tiles=tiles)
+            for a, b in zip(np.r_[0, cuts], np.r_[cuts, ev.size], strict=True):
+                g.update(ev[a:b])
+                out.append(_lists(g))
+        return out
+
+    ref = run(1, 1)
+    for tiles in (2, 3, 8, 64):
+        for n_threads in THREADS:
+            got = run(tiles, n_threads)
+            for a, b in zip(ref, got, strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def net(tiny_bundle):
+    return load_bundle(tiny_bundle).graph_network()
+
+
+def _maps(net, rng: np.random.Generator) -> list[np.ndarray]:
+    chans = [net.stages[0].skip_weight.shape[0] - 3] + [
+        st_.skip_weight.shape[0] - 2 - net.stages[i].skip_weight.shape[1]
+        for i, st_ in enumerate(net.stages[1:])
+    ]
+    sizes = [(32, 40), (16, 20), (8, 10), (4, 5), (2, 3)]
+    return [
+        rng.standard_normal((c, hh, ww)).astype(np.float32)
+        for c, (hh, ww) in zip(chans, sizes, strict=True)
+    ]
+
+
+def _state_digests(net, ev: np.ndarray, tiles: int, n_threads: int, lazy: bool) -> list[str]:
+    """SHA-256 of every stage's positions, edges, features and hidden features after each
+    micro-batch (5 ms steps into a 20 ms window, a new frame every 4 steps)."""
+    rng = np.random.default_rng(11)
+    out = []
+    with at_threads(n_threads):
+        gnn = IncrementalGNN(net, 20_000, capacity=64, lazy=lazy, tiles=tiles)
+        t = ev["t"]
+        for step, t_end in enumerate(range(int(t[0]) + 5_000, int(t[-1]) + 5_001, 5_000)):
+            if step % 4 == 0:
+                gnn.set_frame(_maps(net, rng))
+            lo, hi = np.searchsorted(t, [t_end - 5_000, t_end], side="right")
+            gnn.update(ev[lo:hi], t_end)
+            h = hashlib.sha256()
+            for s in range(len(net.stages)):
+                g = gnn.stage(s)
+                for a in (g.pos, g.src, g.dst, g.feats, gnn.stage_hidden(s)):
+                    h.update(np.ascontiguousarray(a).tobytes())
+            out.append(h.hexdigest())
+    return out
+
+
+def test_incremental_state_same_bits_any_threads_and_tiles(net, parallel_always, monkeypatch):
+    """Every stage after every micro-batch, eager and lazy: 1, 2, 4 threads x 1, 3, 8 tiles
+    give the 1-thread, 1-tile bits (the parallel bookkeeping kernels forced on too)."""
+    from eventad.runtime.incremental import update_kernels
+
+    monkeypatch.setattr(update_kernels, "PARALLEL_MIN_ROWS", 1)
+    rng = np.random.default_rng(5)
+    ev = random_events(rng, 6000, 320, 240, duration_us=60_000, clustered=True)
+    ref = _state_digests(net, ev, 1, 1, lazy=False)
+    assert len(ref) >= 10
+    for n_threads in THREADS:
+        for tiles in (1, 3, 8):
+            assert _state_digests(net, ev, tiles, n_threads, lazy=False) == ref, (
+                n_threads,
+                tiles,
+            )
+    assert _state_digests(net, ev, 8, 2, lazy=True) == ref
+
+
+@pytest.mark.parametrize(
+    ("seed", "window", "max_batch", "tiles", "n_threads"),
+    [(0, 20_000, 400, 8, 2), (1, 5_000, 30, 3, 4), (2, 40_000, 2000, 5, 1), (3, 12_000, 400, 2, 4)],
+)
+def test_incremental_equals_batch_any_threads_and_tiles(
+    net, parallel_always, seed, window, max_batch, tiles, n_threads
+):
+    """The equality-to-batch property of tests/test_incremental_gnn.py at these counts."""
+    from tests.test_incremental_gnn import _replay
+
+    rng = np.random.default_rng(seed)
+    ev = random_events(rng, 1200, 320, 240, duration_us=60_000, clustered=True)
+    with at_threads(n_threads):
+        assert _replay(net, ev, rng, window, max_batch, 0.2, check_every=2, tiles=tiles) > 0
+
+
+@pytest.mark.slow
+def test_four_threads_in_a_child_process(tmp_path):
+    """This module again with numba allowed 4 threads (``NUMBA_NUM_THREADS=4``, more than this
+    host's cores if need be), so the 4-thread cases above really run at 4."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if int(numba.config.NUMBA_NUM_THREADS) >= 4:
+        pytest.skip("numba already allows 4 threads here: the cases above ran at 4")
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, NUMBA_NUM_THREADS="4")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-p",
+            "no:cacheprovider",
+            "-q",
+            __file__,
+            "-k",
+            "not four_threads",
+        ],  # fmt: skip
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=False,
+    )
+    tail = (proc.stdout + proc.stderr)[-3000:]
+    assert proc.returncode == 0, tail
+    assert " passed" in tail and " failed" not in tail, tail
