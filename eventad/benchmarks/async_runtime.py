@@ -87,7 +87,7 @@ def feed_updates(gnn, events, t0: int, t1: int, step_us: int, record: list | Non
         dt = time.perf_counter() - t_a
         total += dt
         if record is not None:
-            record.append((dt, int(hi - lo), st.macs.total()))
+            record.append((dt, int(hi - lo), st.macs.total(), st))
         b = e
     return total
 
@@ -374,9 +374,44 @@ def incremental_vs_recompute(net, events, t_start: int, batch_runtime: bool) -> 
     m_floor = n_new * (per_row + int(np.prod(st0.skip_weight.shape))) + e_new * per_row
     out["stage0_new_events_macs"] = m_floor
     out["macs_ceiling"] = m_rec / m_floor if m_floor else 0.0
+    out.update(_pooled_bound(net, rec[0][3], m_rec, m_floor))
     for name, (m2, t2) in variants.items():
         out[name] = {"incremental_macs": m2, "macs": m_rec / m2 if m2 else 0.0, "seconds": t2}
     return out
+
+
+def _pooled_bound(net, stats, m_rec: int, m_floor: int) -> dict:
+    """What bounds ``macs`` for this update: per pooled stage its live nodes, the rows whose
+    inputs changed (new max or mean, newly alive), moved or whose in-edge set changed, the rows
+    recomputed and the MACs; ``macs_without_pooled``: recompute / (the update's MACs less every
+    pooled stage's), the ratio even free pooled stages would give; ``target_0_9_ceiling``:
+    0.9 x ``macs_ceiling``, and ``pooled_macs_allowed`` for it (MACs the pooled stages may
+    cost then; negative: out of reach whatever they cost)."""
+    per_stage = stats.macs.per_stage()
+    first = net.stages[0].name
+    pooled = {}
+    for st in net.stages[1:]:
+        r = stats.rows
+        pooled[st.name] = {
+            "alive": r.get(f"{st.name}.alive", 0),
+            "inputs_changed": r.get(f"{st.name}.inputs_changed", 0),
+            "moved": r.get(f"{st.name}.moved", 0),
+            "edges_changed": r.get(f"{st.name}.edges_changed", 0),
+            "rows_conv_a": r.get(f"{st.name}.conv_a", 0),
+            "rows_conv_b": r.get(f"{st.name}.conv_b", 0),
+            "macs": per_stage.get(st.name, 0),
+        }
+    m_pool = sum(v["macs"] for v in pooled.values())
+    m_inc = stats.macs.total()
+    target = 0.9 * (m_rec / m_floor) if m_floor else 0.0
+    return {
+        "pooled_stages": pooled,
+        "stage0_macs": per_stage.get(first, 0),
+        "pooled_macs": m_pool,
+        "macs_without_pooled": m_rec / (m_inc - m_pool) if m_inc > m_pool else 0.0,
+        "target_0_9_ceiling": target,
+        "pooled_macs_allowed": (m_rec / target - (m_inc - m_pool)) if target else 0.0,
+    }
 
 
 def single_event_macs(

@@ -19,9 +19,11 @@ at 2 threads (measured on AVX2: 12 % of the batch runtime's stage-1 features dif
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import numba
@@ -32,6 +34,7 @@ _BLAS_FIRST = None  # the first threadpool_limits object: it restores the librar
 # called with the new count (None: unset again) when it changes; graph/int8_layers.py registers
 # the threads of its integer product here (core imports no room above it)
 _LISTENERS: list[Callable[[int | None], None]] = []
+_POOL: ThreadPoolExecutor | None = None  # worker threads of `run_each` (made at first use)
 
 
 def _set_blas_threads(n: int | None) -> None:
@@ -127,3 +130,32 @@ def use_threads(n: int | None) -> Iterator[int]:
             numba.set_num_threads(old_numba)
         else:
             graph_threads(old)
+
+
+def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> None:
+    """``work(i)`` for i in 0..count-1 on ``n`` threads (default `apply()`): the calling thread
+    and n - 1 pool workers each take the next i until none is left (items of uneven cost, or a
+    core another job holds, balance). ``work`` should release the GIL (a ``nogil`` numba
+    kernel); what it writes must not depend on which thread runs it. Exceptions propagate."""
+    global _POOL
+    n = apply() if n is None else int(n)
+    n = max(1, min(n, count))
+    if n == 1:
+        for i in range(count):
+            work(i)
+        return
+    with _LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max(1, max_threads() - 1), thread_name_prefix="graph")
+    items = itertools.count()  # next() is atomic under the GIL
+
+    def drain() -> None:
+        for i in items:
+            if i >= count:
+                return
+            work(i)
+
+    futures: Sequence = [_POOL.submit(drain) for _ in range(n - 1)]
+    drain()
+    for f in futures:
+        f.result()

@@ -10,8 +10,8 @@ then holds exactly what the one global ring of that pixel would hold, so each ev
 same sources in the same order as `event_graph.search_insert_t`, whatever the tile count and
 whatever thread runs a tile (each event's row is written by the one tile that owns its column).
 
-The tiles run in parallel (numba ``prange`` over tiles); the halo costs each tile a pass over
-the batch's x and the pushes of at most ``2 r`` extra columns.
+The tiles run in parallel on the graph threads (`run_tiles`); the halo costs each tile a pass
+over the batch's x and the pushes of at most ``2 r`` extra columns.
 
 Shapes: N new events, T tiles, H sensor rows, ``tw`` the widest tile with its halo, D the ring
 depth; the rings are [T, H tw, D] int64 (about (W + 2 r T) / W times one global ring).
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from eventad.runtime.core import threads
 from eventad.runtime.graph.event_graph import T_NONE, _search
 
 
@@ -61,7 +62,7 @@ def tile_geometry(width: int, tiles: int, halo: int) -> TileGeometry:
 
 
 def empty_rings(geom: TileGeometry, height: int, depth: int):
-    """(ring [T, H tw, D] = -1, head [T, H tw] = 0, ring_t [T, H tw] = T_NONE) for `search_tiles`."""
+    """(ring [T, H tw, D] = -1, head [T, H tw] = 0, ring_t [T, H tw] = T_NONE) for `run_tiles`."""
     npix = int(height) * geom.ring_width
     t = geom.count
     return (
@@ -141,51 +142,6 @@ def _by_tile(x, x1):  # pragma: no cover - compiled
     return order, start
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def search_tiles(
-    x,
-    y,
-    t,
-    seq0,
-    tcol,
-    base,
-    lo,
-    ring,
-    head,
-    ring_t,
-    x0,
-    x1,
-    xlo,
-    xhi,
-    height,
-    dxs,
-    dys,
-    gate,
-    k_max,
-    nbr,
-):  # pragma: no cover - compiled
-    """`event_graph.search_insert_t` (causal insertion, no per-pixel cut) over column tiles in
-    parallel: nbr[i, :k_max] = the sources of new event i (seq ``seq0 + i``), -1 padded.
-
-    ``ring``/``head``/``ring_t``: `empty_rings` of the tiles, kept across calls; ``x0``..``xhi``
-    the `TileGeometry` arrays. The tiles' pixels are local: q = y tw + (x - xlo[k]); a search
-    near a tile edge that is not the sensor's never reaches past the halo, so the local bounds
-    check is the sensor's. Each tile writes its rows into its own run of a buffer (no two
-    threads write one cache line), copied to ``nbr`` afterwards."""
-    no_cut = np.zeros(0, np.int64)
-    order, start = _by_tile(x, x1)
-    buf = np.empty((x.shape[0], nbr.shape[1]), np.int64)
-    for k in numba.prange(x0.shape[0]):
-        _search_tile(
-            k, x, y, t, seq0, tcol, base, lo, no_cut, ring, head, ring_t, x0[k], x1[k], xlo[k],
-            xhi[k], height, dxs, dys, gate, k_max, buf, start[k],
-        )  # fmt: skip
-    for p in range(order.shape[0]):
-        i = order[p]
-        for j in range(k_max):
-            nbr[i, j] = buf[p, j]
-
-
 @numba.njit(cache=True, nogil=True)
 def search_tiles_serial(
     x,
@@ -209,7 +165,14 @@ def search_tiles_serial(
     k_max,
     nbr,
 ):  # pragma: no cover - compiled
-    """`search_tiles` on the calling thread, tile after tile (the same rows)."""
+    """`event_graph.search_insert_t` (causal insertion, no per-pixel cut) over column tiles,
+    tile after tile: nbr[i, :k_max] = the sources of new event i (seq ``seq0 + i``), -1 padded.
+
+    ``ring``/``head``/``ring_t``: `empty_rings` of the tiles, kept across calls; ``x0``..``xhi``
+    the `TileGeometry` arrays. The tiles' pixels are local: q = y tw + (x - xlo[k]); a search
+    near a tile edge that is not the sensor's never reaches past the halo, so the local bounds
+    check is the sensor's. Each tile writes its rows into its own run of a buffer (in parallel
+    no two threads write one cache line), copied to ``nbr`` afterwards."""
     no_cut = np.zeros(0, np.int64)
     order, start = _by_tile(x, x1)
     buf = np.empty((x.shape[0], nbr.shape[1]), np.int64)
@@ -222,3 +185,74 @@ def search_tiles_serial(
         i = order[p]
         for j in range(k_max):
             nbr[i, j] = buf[p, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def search_one_tile(
+    k,
+    x,
+    y,
+    t,
+    seq0,
+    tcol,
+    base,
+    lo,
+    ring,
+    head,
+    ring_t,
+    x0,
+    x1,
+    xlo,
+    xhi,
+    height,
+    dxs,
+    dys,
+    gate,
+    k_max,
+    buf,
+    start,
+):  # pragma: no cover - compiled
+    """Tile k of `search_tiles_serial` alone (its rows into ``buf`` from ``start[k]``), without the
+    GIL: tiles on separate Python threads run in parallel."""
+    no_cut = np.zeros(0, np.int64)
+    _search_tile(
+        k, x, y, t, seq0, tcol, base, lo, no_cut, ring, head, ring_t, x0[k], x1[k], xlo[k],
+        xhi[k], height, dxs, dys, gate, k_max, buf, start[k],
+    )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True)
+def scatter_rows(order, buf, nbr, k_max):  # pragma: no cover - compiled
+    """nbr[order[p], :k_max] = buf[p, :k_max]."""
+    for p in range(order.shape[0]):
+        i = order[p]
+        for j in range(k_max):
+            nbr[i, j] = buf[p, j]
+
+
+def run_tiles(
+    parallel: bool, x, y, t, seq0, tcol, base, lo, ring, head, ring_t, x0, x1, xlo, xhi, height,
+    dxs, dys, gate, k_max, nbr,
+) -> None:  # fmt: skip
+    """The tiled search of one batch (arguments of `search_tiles_serial`): with ``parallel`` each tile
+    is one `search_one_tile` call on the graph threads (runtime/core/threads.py `run_each`:
+    Python threads, the kernel without the GIL; measured faster here than numba's prange over
+    the tiles, which ran 2x slower than one thread on this 2-core host), else
+    `search_tiles_serial`. The same rows either way."""
+    if not parallel:
+        search_tiles_serial(
+            x, y, t, seq0, tcol, base, lo, ring, head, ring_t, x0, x1, xlo, xhi, height, dxs,
+            dys, gate, k_max, nbr,
+        )  # fmt: skip
+        return
+    order, start = _by_tile(x, x1)
+    buf = np.empty((x.shape[0], nbr.shape[1]), np.int64)
+
+    def one(k: int) -> None:
+        search_one_tile(
+            k, x, y, t, seq0, tcol, base, lo, ring, head, ring_t, x0, x1, xlo, xhi, height, dxs,
+            dys, gate, k_max, buf, start,
+        )  # fmt: skip
+
+    threads.run_each(one, int(x0.shape[0]))
+    scatter_rows(order, buf, nbr, k_max)

@@ -53,12 +53,7 @@ from eventad.runtime.graph.event_graph import (
     replay_search,
     spiral_offsets,
 )
-from eventad.runtime.graph.tiled_search import (
-    empty_rings,
-    search_tiles,
-    search_tiles_serial,
-    tile_geometry,
-)
+from eventad.runtime.graph.tiled_search import empty_rings, run_tiles, tile_geometry
 
 #: new events below which the tiled search runs on the calling thread (same rows either way)
 PARALLEL_MIN_EVENTS = 2048
@@ -252,12 +247,10 @@ class IncrementalEventGraph:
         cols["nbr"][rows] = -1
         if self.per_pixel > 0 and self.k > 0:
             tg = self.tiles
-            search = search_tiles_serial
-            if n >= PARALLEL_MIN_EVENTS and tg.count > 1 and threads.apply() > 1:
-                search = search_tiles
+            parallel = n >= PARALLEL_MIN_EVENTS and tg.count > 1 and threads.apply() > 1
             t0 = time.perf_counter()
-            search(
-                x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr, self.fifo_t,
+            run_tiles(
+                parallel, x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr, self.fifo_t,
                 tg.x0, tg.x1, tg.lo, tg.hi, p.height, self._dxs, self._dys, p.time_gate_us,
                 self.k, cols["nbr"][rows],
             )  # fmt: skip

@@ -1018,6 +1018,11 @@ class IncrementalGNN:
         lvl.out[died] = 0.0
         rows[f"{name}.conv_a"] = int(ra.size)
         rows[f"{name}.conv_b"] = int(rb.size)
+        # why rows were recomputed: inputs changed (or newly alive), moved, in-edges changed
+        rows[f"{name}.inputs_changed"] = int(xc.size)
+        rows[f"{name}.moved"] = int(moved.size)
+        rows[f"{name}.edges_changed"] = int(e_in.size)
+        rows[f"{name}.alive"] = int(np.count_nonzero(alive))
         return oc, died, moved, t_alive[newly]
 
     def _conv_pooled(
