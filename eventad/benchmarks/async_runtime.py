@@ -186,6 +186,9 @@ def _digest(gnn) -> str:
 
 
 PREDICT_CORES = (4, 8, 12)  # Amdahl predictions: 12 = AGX Orin's Cortex-A78AE cores
+#: parts of an update (``stage_ms`` keys) whose work is split over the graph threads, besides
+#: the spline kernels (``*.spline``): the tiled neighbour search
+PARALLEL_PARTS = ("graph_build.search",)
 
 
 def amdahl(p: float, n: float) -> float:
@@ -212,7 +215,10 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
     threads) ms, speedup and fitted share p; the whole update's p fitted from the parts
     (sum of serial-time-weighted part shares, = the total's fit without clipping), the same
     with the host's measured parallel speedup as the core count (``host_speedup``: what n
-    threads are worth here), and Amdahl's predictions at PREDICT_CORES."""
+    threads are worth here), the structural p (the share of the 1-thread time spent in the
+    parts that split over the threads: PARALLEL_PARTS and the spline kernels; Amdahl's p if
+    those parts scaled perfectly, an upper bound that no load on the host changes) and
+    Amdahl's predictions at PREDICT_CORES for each."""
     parts = [k for k in serial if k not in ("total", "other")]
     t1 = sum(serial[k] for k in parts)
     stages = {}
@@ -231,9 +237,14 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
         if t1 > 0:
             p_fit += a / t1 * pk
             p_host += a / t1 * ph
+    par = [k for k in parts if k in PARALLEL_PARTS or k.endswith(".spline")]
+    p_struct = sum(serial[k] for k in par) / t1 if t1 > 0 else 0.0
     return {
         "threads": n,
         "stages": stages,
+        "parallel_parts": par,
+        "parallel_fraction_structural": p_struct,
+        "predicted_speedup_structural": {str(c): amdahl(p_struct, c) for c in PREDICT_CORES},
         "serial_ms": serial.get("total", 0.0),
         "parallel_ms": parallel.get("total", 0.0),
         "parallel_fraction": p_fit,

@@ -15,8 +15,10 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   part of an update its serial (1 thread) and parallel ms, speedup and share p, the update's p
   fitted from the parts, the host's own parallel speedup on an ideal kernel in the same run
   (``host_parallel_speedup``: a shared machine gives less than its core count), p with that
-  speedup as the core count (``parallel_fraction_host_normalised``) and the predictions of
-  both; ``stage_ms``: mean ms per 50 ms update by part (graph build, its tiled neighbour search
+  speedup as the core count (``parallel_fraction_host_normalised``), the structural p (the
+  1-thread time share of the parts that split over the threads: the tiled search and the spline
+  kernels; ``parallel_fraction_structural``) and the predictions of each; ``stage_ms``: mean
+  ms per 50 ms update by part (graph build, its tiled neighbour search
   ``graph_build.search``, row insertion, stage-0 and pool-1 bookkeeping, pooled stages, the
   spline kernels of each stage, the rest; timed by the runtime itself:
   ``IncrementalGNN.timer``, a ``StageTimer`` over ``UPDATE_PARTS``), ``stage_ms_by_threads`` /
@@ -24,7 +26,11 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   at 1, 5, 50 ms; ``batch_latency_ms`` {p50, p99}: time of one 5 ms micro-batch update;
 * ``incremental_vs_recompute``: a 1 s window, then one 50 ms micro-batch (with the expiry it
   causes): cost of the incremental update vs a from-scratch pass over the new window, in MACs
-  and in wall time (our engine from empty, and the batch runtime ``GraphNetwork.run``); the
+  and in wall time (our engine from empty, and the batch runtime ``GraphNetwork.run``); what
+  bounds it: ``macs_ceiling`` (the new events' own stage-0 rows), per pooled stage its live
+  nodes, the rows whose inputs changed, moved or whose in-edges changed and the rows
+  recomputed (``pooled_stages``), ``macs_without_pooled`` (the ratio with free pooled stages)
+  and ``pooled_macs_allowed`` for ``target_0_9_ceiling`` (negative: out of reach); the
   clip's rate rises over time, so ``incremental_vs_recompute_constant_rate`` repeats it on a
   synthetic 0.5 Mev/s stream (the window then holds 20 micro-batches' worth of events), and
   ``incremental_vs_recompute_localized`` on one whose activity stays in 4 moving blobs;
@@ -188,6 +194,20 @@ def format_human(r: dict) -> str:
                         for k, v in st["stages"].items()
                     )
                 )
+        ivr = c.get("incremental_vs_recompute", {})
+        if "pooled_stages" in ivr:
+            first = next(iter(ivr["pooled_stages"].items()), None)
+            lines.append(
+                f"        inc/rec MACs (clip, 50 ms after 1 s): {ivr['macs']:.2f}, ceiling "
+                f"{ivr['macs_ceiling']:.2f}, 0.9 x ceiling {ivr['target_0_9_ceiling']:.2f}; "
+                f"free pooled stages would give {ivr['macs_without_pooled']:.2f}"
+                + (
+                    f"; {first[0]} inputs changed on {first[1]['inputs_changed']} of "
+                    f"{first[1]['alive']} nodes"
+                    if first
+                    else ""
+                )
+            )
         sm = c.get("stage_ms")
         if sm:
             lines.append(
@@ -222,6 +242,10 @@ def _scaling_line(by_threads: dict, model: dict) -> str:
             f"{st['host_parallel_speedup']:.2f}x on an ideal kernel; normalised p "
             f"{st['parallel_fraction_host_normalised']:.2f} -> "
             + ", ".join(f"{k} cores {v:.2f}x" for k, v in pred.items())
+            + f"; structural p {st['parallel_fraction_structural']:.2f} -> "
+            + ", ".join(
+                f"{k} cores {v:.2f}x" for k, v in st["predicted_speedup_structural"].items()
+            )
             + ")"
         )
     return out
