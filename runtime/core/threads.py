@@ -28,6 +28,13 @@ from contextlib import contextmanager
 
 import numba
 
+# numba's OpenMP workers spin-wait between parallel regions by default; on a host whose cores
+# other jobs share, the spinning worker takes the cycles of the serial work in between (`eventad
+# bench async`, tiny, 50 ms, 2 cores at load ~3.4: 2 threads 0.70x of 1 thread spinning, 0.95x
+# passive, alternating runs; docs/threads.md). Passive unless the user chose; read when the
+# OpenMP library starts, i.e. before the first parallel kernel runs.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 _LOCK = threading.Lock()
 _THREADS: int | None = None  # None: not set yet (all cores at first use)
 _BLAS_FIRST = None  # the first threadpool_limits object: it restores the libraries' defaults
