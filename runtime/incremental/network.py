@@ -404,6 +404,20 @@ def _union(*arrays: np.ndarray) -> np.ndarray:
     return a[keep]
 
 
+def _union_ids(
+    size: int, *arrays: np.ndarray, offset: int = 0, ranges: Sequence[tuple[int, int]] = ()
+) -> np.ndarray:
+    """`_union` of integer arrays with values in [0, size) and of the ranges [a, b) (given
+    with ``offset`` added, as the result is): a flag per value instead of a sort, O(N + size)."""
+    flag = np.zeros(size, bool)
+    for a in arrays:
+        flag[a] = True
+    for a, b in ranges:
+        flag[a - offset : b - offset] = True
+    out = np.flatnonzero(flag)
+    return out + offset if offset else out
+
+
 def _with_new(old: np.ndarray, n0: int, n1: int) -> np.ndarray:
     """Sorted union of ``old`` (sorted, unique, < n0) and the new rows n0..n1-1."""
     new = np.arange(n0, n1, dtype=np.int64)
@@ -824,7 +838,14 @@ class IncrementalGNN:
         # --- edges: level-0 edges removed (touching expired events, or re-keyed because their
         # destination left the t/T = 1 voxel) and added (new events, re-keyed ones)
         vgeom = (self._vox_cols, m, self._pair_geom[2], self._pair_geom[3], self._pair_geom[4])
-        slot_exp = _ik.pair_slots_range(nbr_all, vox, e0, e1, e0, b, *vgeom)
+        # every event before this batch expired (a micro-batch as long as the window): every
+        # counted edge goes, so the count table is cleared instead of removing edge by edge
+        turnover = e1 > e0 and g.lo >= n0 and lost.size == 0 and re_seq.size == 0
+        if turnover:
+            slot_exp = np.zeros(0, np.int64)
+            self.edge_count1[:] = 0
+        else:
+            slot_exp = _ik.pair_slots_range(nbr_all, vox, e0, e1, e0, b, *vgeom)
         nbr_lost = nbr_all[lost - b]  # searched-again rows: new lists, all live
         hit = (nbr_lost >= e0) & (nbr_lost < e1)
         d_lost = np.broadcast_to(lost[:, None], nbr_lost.shape)[hit]
@@ -864,7 +885,17 @@ class IncrementalGNN:
             ]
         )
         edge_dst = np.zeros(0, np.int64)
-        if slot_rem.size or slot_add.size:
+        if turnover:  # new edge set = the batch's pairs; gone / came net of the old set
+            geom = self._pair_geom
+            came = _ik.update_pair_counts(self.edge_count1, slot_rem, slot_add)[1]
+            new_keys = np.sort(_ik.slot_pairs(came, *geom))
+            old_keys = lvl.keys
+            if not np.array_equal(new_keys, old_keys):
+                gone = np.setdiff1d(old_keys, new_keys, assume_unique=True)
+                came = np.setdiff1d(new_keys, old_keys, assume_unique=True)
+                lvl.set_keys(new_keys)
+                edge_dst = np.unique(np.concatenate([gone, came]) % m)
+        elif slot_rem.size or slot_add.size:
             geom = self._pair_geom
             gone, came = _ik.update_pair_counts(self.edge_count1, slot_rem, slot_add)
             gone, came = _ik.slot_pairs(gone, *geom), _ik.slot_pairs(came, *geom)
@@ -883,7 +914,7 @@ class IncrementalGNN:
             - np.bincount(mv_old, minlength=m)
         )
         ch_v = vox[changed0 - b]
-        touched = _union(exp_v, new_v, ch_v, mv_old, mv_new)
+        touched = _union_ids(m, exp_v, new_v, ch_v, mv_old, mv_new)
         if self._pending is None:
             lvl.snapshot()
         if touched.size == 0:
@@ -912,8 +943,8 @@ class IncrementalGNN:
         incr = touched[alive_t & ~full[touched]]
         if incr.size:
             # max(old, new values of joining or changed members)
-            grow = _union(
-                np.arange(n0, n1, dtype=np.int64), changed0, np.arange(mv0, mv1, dtype=np.int64)
+            grow = _union_ids(
+                n1 - g.lo, changed0 - g.lo, offset=g.lo, ranges=((n0, n1), (mv0, mv1))
             )
             gv = vox[grow - b]
             flag = np.zeros(m, bool)
