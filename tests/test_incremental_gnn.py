@@ -557,6 +557,39 @@ def test_members_and_segment_max_kernels_equal_numpy(rng):
     np.testing.assert_array_equal(x[heads], np.maximum(x0[heads], red))
 
 
+def test_stream_max_kernels_are_segment_max_bit_for_bit(rng):
+    """Members read in seq order (pool 1) give the sorted form's bits: signed zeros, NaN and
+    ties included."""
+    from eventad.runtime.incremental.update_kernels import (
+        members_by_voxel,
+        segment_max,
+        stream_max,
+        stream_max_flagged,
+    )
+
+    m, n = 25, 600
+    vox = rng.integers(0, m, n)
+    flag = rng.random(m) < 0.6
+    za = rng.choice(np.array([-0.0, 0.0, 1.0, -1.0, 2.5, np.nan], np.float32), (n + 7, 3))
+    zb = rng.standard_normal((n + 7, 4)).astype(np.float32)
+    zb[rng.random(zb.shape) < 0.2] = -0.0
+    stamp = rng.integers(-1, 6, n + 7)
+    x0 = rng.standard_normal((m, 7)).astype(np.float32)
+    xs0 = rng.integers(-1, 6, m)
+    members, mv, _ = members_by_voxel(vox, flag, m)
+    want, want_s = x0.copy(), xs0.copy()
+    segment_max(members + 7, mv, za, zb, stamp, want, want_s, False)
+    got, got_s = x0.copy(), xs0.copy()
+    stream_max_flagged(vox, flag, 7, za, zb, stamp, got, got_s)
+    assert want.tobytes() == got.tobytes() and np.array_equal(want_s, got_s)
+    sel = np.flatnonzero(flag[vox])  # seq order
+    want, want_s = x0.copy(), xs0.copy()
+    segment_max(members + 7, mv, za, zb, stamp, want, want_s, True)
+    got, got_s = x0.copy(), xs0.copy()
+    stream_max(sel + 7, vox[sel], za, zb, stamp, got, got_s)
+    assert want.tobytes() == got.tobytes() and np.array_equal(want_s, got_s)
+
+
 def test_pair_slots_round_trip_and_refuse_far_pairs(rng):
     from eventad.runtime.incremental.update_kernels import pair_slots, slot_pairs
 

@@ -954,22 +954,20 @@ class IncrementalGNN:
             fresh = incr[~alive_before[incr]]
             lvl.x[fresh] = -np.inf
             lvl.stamp[fresh] = NO_FRAME
-            if grow.size:
-                order = _ik.stable_order(gv, m)  # argsort(gv, kind="stable")
-                _segment_max(
-                    grow[order] - b, gv[order], out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, True
-                )
+            if grow.size:  # in seq order: each voxel's members in the sorted form's order
+                _ik.stream_max(grow - b, gv, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp)
         fv = np.flatnonzero(full)
-        if fv.size:
+        if fv.size and reduce == "max":  # the live events read in seq order
+            _ik.stream_max_flagged(
+                g.col("vox"), full, g.lo - b, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp
+            )
+        elif fv.size:  # float32 sequential mean in batch (seq) order, as the batch pooling
             members, mv, starts = self._members0(full)
-            if reduce == "max":
-                _segment_max(members, mv, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp, False)
-            else:  # float32 sequential mean in batch (seq) order, as the batch pooling
-                z = np.concatenate([out_cur[members], img_cur[members]], axis=1)
-                cnt = np.diff(np.append(starts, mv.size))
-                red = scatter_mean_f32(z, np.repeat(np.arange(starts.size), cnt), cnt)
-                lvl.x[mv[starts]] = red
-                lvl.stamp[mv[starts]] = np.maximum.reduceat(stamp_cur[members], starts)
+            z = np.concatenate([out_cur[members], img_cur[members]], axis=1)
+            cnt = np.diff(np.append(starts, mv.size))
+            red = scatter_mean_f32(z, np.repeat(np.arange(starts.size), cnt), cnt)
+            lvl.x[mv[starts]] = red
+            lvl.stamp[mv[starts]] = np.maximum.reduceat(stamp_cur[members], starts)
         alive_v = touched[alive_t]
         if alive_v.size:  # float32 mean of the members' (x/W, y/H), floored onto the pixel grid
             flag = np.zeros(m, bool)

@@ -23,6 +23,9 @@ tests/test_incremental_gnn.py checks them against those sequences.
   maximum in some channel (those need a full recompute);
 * ``segment_max``: per run of equal voxel ids, the channel-wise maximum of the members'
   (out, img) rows and stamps (``np.maximum.reduceat``), optionally against the current value;
+* ``stream_max`` / ``stream_max_flagged``: ``segment_max`` of pool 1 with the members read in
+  seq order (sequential rows; every voxel sees its members in the sorted form's order, so the
+  same bits) instead of sorted by voxel first;
 * ``members_by_voxel``: live events of flagged voxels sorted by (voxel, seq), a stable
   counting sort (``argsort(kind="stable")``);
 * ``stable_order``: ``argsort(kind="stable")`` of voxel ids as a counting sort;
@@ -609,3 +612,54 @@ def rows_citing(nbr, start, stop, s0, s1):  # pragma: no cover - compiled
                 c += 1
                 break
     return out[:c].copy()
+
+
+@numba.njit(inline="always")
+def _max_into(z_a, z_b, stamp, r, v, x, x_stamp):  # pragma: no cover - compiled
+    """x[v] = max(x[v], concat(z_a, z_b)[r]) channel-wise (NaN propagates as in segment_max),
+    x_stamp[v] = max(x_stamp[v], stamp[r])."""
+    ca = z_a.shape[1]
+    for c in range(ca):
+        a = z_a[r, c]
+        if a > x[v, c] or a != a:
+            x[v, c] = a
+    for c in range(z_b.shape[1]):
+        a = z_b[r, c]
+        if a > x[v, ca + c] or a != a:
+            x[v, ca + c] = a
+    if stamp[r] > x_stamp[v]:
+        x_stamp[v] = stamp[r]
+
+
+@numba.njit(cache=True, nogil=True)
+def stream_max(rows, vox_of, z_a, z_b, stamp, x, x_stamp):  # pragma: no cover - compiled
+    """``segment_max(..., against_current=True)`` of members ``rows`` (store rows, in seq
+    order) with voxels ``vox_of``, read in that order instead of sorted by voxel: each voxel
+    sees its members in the same order, so the same bits, with sequential reads."""
+    for i in range(rows.shape[0]):
+        _max_into(z_a, z_b, stamp, rows[i], vox_of[i], x, x_stamp)
+
+
+@numba.njit(cache=True, nogil=True)
+def stream_max_flagged(vox_live, flag, row0, z_a, z_b, stamp, x, x_stamp):  # pragma: no cover
+    """``segment_max(members_by_voxel(vox_live, flag), ..., against_current=False)``: x[v] =
+    the channel-wise max of the (z_a, z_b) rows of the live events in flagged voxels (row of
+    live event i: ``row0 + i``), x_stamp[v] their max stamp; events read in seq order (each
+    voxel's members in the order the sorted form visits them: the same bits)."""
+    ca = z_a.shape[1]
+    cb = z_b.shape[1]
+    seen = np.zeros(flag.shape[0], np.bool_)
+    for i in range(vox_live.shape[0]):
+        v = vox_live[i]
+        if not flag[v]:
+            continue
+        r = row0 + i
+        if seen[v]:
+            _max_into(z_a, z_b, stamp, r, v, x, x_stamp)
+            continue
+        seen[v] = True
+        for c in range(ca):
+            x[v, c] = z_a[r, c]
+        for c in range(cb):
+            x[v, ca + c] = z_b[r, c]
+        x_stamp[v] = stamp[r]
