@@ -99,8 +99,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar="P",
         help="graph stage on the cpu: the share of an update that runs in parallel (Amdahl's p; "
-        "default: the profile's cpu_parallel_fraction, else the development host's measured "
-        "0.1; measure yours with `eventad bench async --json`, scaling_model.parallel_fraction)",
+        "default: the profile's cpu_parallel_fraction, else 0.31, measured on the development "
+        "host; measure yours with `eventad bench async --json`: "
+        "scaling_model_5ms.stages.parallel_fraction_structural, or the fit parallel_fraction "
+        "on a host whose cores are free)",
     )
     parser.add_argument(
         "--degree",

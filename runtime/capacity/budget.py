@@ -58,12 +58,18 @@ DEFAULT_EFFICIENCY = {
 #: graph stage on a chip's CPU cores without a ``cpu_gather_efficiency`` entry (assumption)
 DEFAULT_CPU_GATHER_EFFICIENCY = 0.05
 #: share p of one async graph update that runs in parallel, for a profile without a
-#: ``cpu_parallel_fraction`` entry: the Amdahl fit of ``eventad bench async`` 1 vs 2 threads
-#: (``scaling_model.parallel_fraction``) on the development host (docs/budget.md "Engines")
-DEFAULT_CPU_PARALLEL_FRACTION = 0.1
+#: ``cpu_parallel_fraction`` entry: ``eventad bench async``'s structural fraction at the
+#: budget's 5 ms micro-batches (``scaling_model_5ms.stages.parallel_fraction_structural``: the
+#: 1-thread share of an update in the parts split over the threads, the lower of tiny and
+#: paper), measured on the development host (docs/budget.md "Engines")
+DEFAULT_CPU_PARALLEL_FRACTION = 0.31
 DEFAULT_CPU_PARALLEL_SOURCE = (
-    "eventad bench async --configs tiny,paper --parts graph: scaling_model.parallel_fraction "
-    "0.0 (tiny) / 0.11 (paper) on the 2-core development host, 2026-12-15"
+    "eventad bench async --configs tiny,paper --parts graph: "
+    "scaling_model_5ms.stages.parallel_fraction_structural 0.33 (tiny) / 0.31 (paper), 5 ms "
+    "micro-batches (50 ms: 0.54 / 0.46), the 1-thread share of an update in the parts split "
+    "over the threads (tiled neighbour search, spline kernels); the 1 vs 2 thread fit was "
+    "0.0 / 0.05 on the shared 2-core development host, which gave an ideal parallel kernel "
+    "0.8-1.0x at 2 threads in the same run, 2026-12-22"
 )
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)
