@@ -709,3 +709,15 @@ def test_basis_weight_kernel_is_the_einsum_bit_for_bit(rng):
     out = np.empty((50, 9, 7), np.float32)
     basis_weights(idx, w, k64, out)
     np.testing.assert_array_equal(out, np.einsum("ek,ekio->eio", w, k64[idx]).astype(np.float32))
+
+
+def test_replace_keys_is_the_numpy_set_update(rng):
+    from eventad.runtime.incremental.update_kernels import replace_keys
+
+    for n in (0, 1, 50, 3000):
+        keys = np.unique(rng.integers(0, 10_000, n))
+        gone = np.sort(rng.choice(keys, rng.integers(0, keys.size + 1), replace=False))
+        pool = np.setdiff1d(np.arange(10_000), keys)
+        came = np.sort(rng.choice(pool, int(rng.integers(0, 200)), replace=False))
+        want = np.union1d(keys[~np.isin(keys, gone, assume_unique=True)], came)
+        np.testing.assert_array_equal(replace_keys(keys, gone, came), want)

@@ -351,7 +351,7 @@ class _PooledLevel:
         self.keys = keys
         self.src = keys // self.m
         self.dst = keys % self.m
-        order = np.argsort(self.dst, kind="stable")
+        order = _ik.stable_order(self.dst, self.m)  # np.argsort(dst, kind="stable")
         self.src_by_dst = self.src[order]  # the same edges sorted by destination
         self.dst_by_dst = self.dst[order]
 
@@ -900,8 +900,8 @@ class IncrementalGNN:
             gone, came = _ik.update_pair_counts(self.edge_count1, slot_rem, slot_add)
             gone, came = _ik.slot_pairs(gone, *geom), _ik.slot_pairs(came, *geom)
             if gone.size or came.size:
-                kept = lvl.keys[~np.isin(lvl.keys, gone, assume_unique=True)]
-                lvl.set_keys(np.union1d(kept, came))
+                # union1d(keys without gone, came): gone are kept keys, came new ones
+                lvl.set_keys(_ik.replace_keys(lvl.keys, np.sort(gone), np.sort(came)))
                 edge_dst = np.unique(np.concatenate([gone, came]) % m)
         # --- members
         exp_v = vox[e0 - b : e1 - b]

@@ -663,3 +663,26 @@ def stream_max_flagged(vox_live, flag, row0, z_a, z_b, stamp, x, x_stamp):  # pr
         for c in range(cb):
             x[v, ca + c] = z_b[r, c]
         x_stamp[v] = stamp[r]
+
+
+@numba.njit(cache=True, nogil=True)
+def replace_keys(keys, gone, came):  # pragma: no cover - compiled
+    """``np.union1d(keys[~np.isin(keys, gone)], came)`` for sorted unique ``keys`` and sorted
+    unique ``gone`` (a subset of keys) and ``came`` (disjoint from keys): one merge, O(K + G +
+    C) instead of two sorts."""
+    out = np.empty(keys.shape[0] - gone.shape[0] + came.shape[0], np.int64)
+    i = j = c = o = 0
+    nk, ng, nc = keys.shape[0], gone.shape[0], came.shape[0]
+    while i < nk or c < nc:
+        if i < nk and j < ng and keys[i] == gone[j]:
+            i += 1
+            j += 1
+            continue
+        if c >= nc or (i < nk and keys[i] < came[c]):
+            out[o] = keys[i]
+            i += 1
+        else:
+            out[o] = came[c]
+            c += 1
+        o += 1
+    return out[:o]
