@@ -225,11 +225,13 @@ def test_four_threads_in_a_child_process(tmp_path):
     import subprocess
     import sys
     from pathlib import Path
+    from xml.etree import ElementTree
 
     if int(numba.config.NUMBA_NUM_THREADS) >= 4:
         pytest.skip("numba already allows 4 threads here: the cases above ran at 4")
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, NUMBA_NUM_THREADS="4")
+    report = tmp_path / "junit.xml"
     proc = subprocess.run(
         [
             sys.executable,
@@ -237,7 +239,7 @@ def test_four_threads_in_a_child_process(tmp_path):
             "pytest",
             "-p",
             "no:cacheprovider",
-            "-q",
+            f"--junitxml={report}",
             __file__,
             "-k",
             "not four_threads",
@@ -249,6 +251,9 @@ def test_four_threads_in_a_child_process(tmp_path):
         timeout=1800,
         check=False,
     )
-    tail = (proc.stdout + proc.stderr)[-3000:]
-    assert proc.returncode == 0, tail
-    assert " passed" in tail and " failed" not in tail, tail
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    suite = ElementTree.parse(report).getroot()
+    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
+    counts = {k: int(suite.get(k, 0)) for k in ("tests", "failures", "errors", "skipped")}
+    assert counts["tests"] >= 8 and counts["failures"] == counts["errors"] == 0, counts
+    assert counts["skipped"] == 0, counts  # every case ran, at 4 threads where it asks for 4

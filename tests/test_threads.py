@@ -403,3 +403,28 @@ def test_graph_threads_also_limit_blas():
     with threads.use_threads(1):
         assert blas() == {1}
     assert blas() == before  # the previous setting is back
+
+
+def test_run_each_runs_every_item_once_on_up_to_n_threads():
+    import threading
+
+    for n, count in ((1, 5), (2, 7), (4, 3), (4, 40), (3, 0)):
+        seen: list[int] = []
+        names: set[str] = set()
+        lock = threading.Lock()
+
+        def work(i: int, seen=seen, names=names, lock=lock) -> None:
+            with lock:
+                seen.append(i)
+                names.add(threading.current_thread().name)
+
+        threads.run_each(work, count, n)
+        assert sorted(seen) == list(range(count))
+        assert len(names) <= max(1, min(n, count))
+
+    def boom(i: int) -> None:
+        if i == 3:
+            raise ValueError("item 3")
+
+    with pytest.raises(ValueError, match="item 3"):
+        threads.run_each(boom, 6, 2)

@@ -42,6 +42,7 @@ _BLAS_FIRST = None  # the first threadpool_limits object: it restores the librar
 # the threads of its integer product here (core imports no room above it)
 _LISTENERS: list[Callable[[int | None], None]] = []
 _POOL: ThreadPoolExecutor | None = None  # worker threads of `run_each` (made at first use)
+_POOL_WORKERS = [0]  # its worker count
 
 
 def _set_blas_threads(n: int | None) -> None:
@@ -152,8 +153,11 @@ def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> N
             work(i)
         return
     with _LOCK:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max(1, max_threads() - 1), thread_name_prefix="graph")
+        if _POOL is None or _POOL_WORKERS[0] < n - 1:  # grown to the largest count asked
+            # a smaller pool is dropped, not shut down: a caller on another thread may hold it
+            _POOL = ThreadPoolExecutor(n - 1, thread_name_prefix="graph")
+            _POOL_WORKERS[0] = n - 1
+        pool = _POOL
     items = itertools.count()  # next() is atomic under the GIL
 
     def drain() -> None:
@@ -162,7 +166,7 @@ def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> N
                 return
             work(i)
 
-    futures: Sequence = [_POOL.submit(drain) for _ in range(n - 1)]
+    futures: Sequence = [pool.submit(drain) for _ in range(n - 1)]
     drain()
     for f in futures:
         f.result()
