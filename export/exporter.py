@@ -25,12 +25,14 @@ import torch
 
 from eventad.export.bake import bake_graph
 from eventad.export.checkpoint import Checkpoint, load_into
+from eventad.export.graph_onnx import build_graph_onnx, write_graph_onnx
 from eventad.export.model import EventADModel, TorchBackend, build_model, detection_map_sizes
 from eventad.export.onnx_export import export_cnn, export_head, smooth_frame
 from eventad.export.parity import PARITY_ATOL, PARITY_RTOL, ParityError, ParityReport, double_model
 from eventad.runtime.core.config import ModelConfig
 from eventad.runtime.core.events import EVENT_DTYPE
 from eventad.runtime.graph.network import GraphNetwork
+from eventad.runtime.graph.onnx_engine import OnnxGraphNetwork
 from eventad.runtime.model.bundle import new_bundle, sha256_file
 
 __all__ = ["PARITY_ATOL", "PARITY_RTOL", "ParityError", "export_bundle", "synthetic_window"]
@@ -59,8 +61,10 @@ def graph_parity(
     report: ParityReport,
     model64: EventADModel,
     seed: int = 0,
+    onnx_network: OnnxGraphNetwork | None = None,
 ) -> None:
-    """The numpy graph branch (float32) vs the float64 torch graph branch on a synthetic window.
+    """The numpy graph branch (float32) vs the float64 torch graph branch on a synthetic window,
+    and graph.onnx in onnxruntime (``onnx_network``, outputs ``graph_onnx.*``) likewise.
 
     Both get the same image maps (the float64 model's, rounded to float32 for ours), so the
     figures are the graph branch's own. Outputs: ``graph.scale1``, ``graph.scale2`` (node
@@ -72,11 +76,15 @@ def graph_parity(
     maps32 = [m.astype(np.float32) for m in maps64]
     events = synthetic_window(cfg, seed)
     t_out = ref.graph(events, maps64)
-    n_out = network.run(events, maps32)
-    report.add("graph.scale1", n_out.scale1.feats, t_out.scale1.feats)
-    report.add("graph.scale2", n_out.scale2.feats, t_out.scale2.feats)
-    for i, (a, b) in enumerate(zip(n_out.det, t_out.det, strict=True)):
-        report.add(f"graph.det{i}", a, b)
+    engines = [("graph", network)] + (
+        [] if onnx_network is None else [("graph_onnx", onnx_network)]
+    )
+    for part, net in engines:
+        n_out = net.run(events, maps32)
+        report.add(f"{part}.scale1", n_out.scale1.feats, t_out.scale1.feats)
+        report.add(f"{part}.scale2", n_out.scale2.feats, t_out.scale2.feats)
+        for i, (a, b) in enumerate(zip(n_out.det, t_out.det, strict=True)):
+            report.add(f"{part}.det{i}", a, b)
 
 
 def cnn_parity(path: Path, model64: EventADModel, report: ParityReport, seeds=(0, 1)) -> None:
@@ -164,12 +172,18 @@ def export_bundle(
         with open(draft.path("graph.npz"), "wb") as fh:
             np.savez(fh, **arrays)
         network = GraphNetwork.from_arrays(arrays, graph_meta)
+        log("building graph.onnx ...")
+        graph_model, graph_onnx = build_graph_onnx(arrays, graph_meta)
+        write_graph_onnx(graph_model, draft.path("graph.onnx"))
+        onnx_network = OnnxGraphNetwork(
+            network, graph_meta, draft.path("graph.onnx"), providers="cpu"
+        )
         log(f"parity gate vs float64 torch (rtol {parity_rtol:.3g}, atol {parity_atol:.3g}) ...")
         gate = ParityReport(parity_rtol, parity_atol)
         model64 = double_model(model)
         cnn_parity(draft.path("cnn.onnx"), model64, gate)
         head_parity(draft.path("head.onnx"), model64, gate)
-        graph_parity(model, network, gate, model64)
+        graph_parity(model, network, gate, model64, onnx_network=onnx_network)
         for o in gate.outputs:
             log(
                 f"  {o.name:18s} max abs error {o.max_abs_error:.2e} (max|ref| "
@@ -195,6 +209,7 @@ def export_bundle(
                     "std": list(cfg.image.std),
                 },
                 "graph": graph_meta,
+                "graph_onnx": graph_onnx,
                 "cnn": {
                     "file": "cnn.onnx",
                     "inputs": {"frame": [1, 3, cfg.image.input_height, cfg.image.input_width]},
@@ -223,6 +238,7 @@ def export_bundle(
                     "cnn": gate.worst("cnn"),
                     "head": gate.worst("head"),
                     "graph": g_err,
+                    "graph_onnx": gate.worst("graph_onnx"),
                     "lut": graph_meta["lut_max_error"],
                 },
                 "parity_gate": gate.to_dict(),

@@ -388,6 +388,29 @@ class GraphNetwork:
             events, self.params, self.pool_grids, time_window_us=self.time_window_us, batch=batch
         )
 
+    def image_samples(
+        self, events: np.ndarray, fusion_maps: list[np.ndarray], graphs: list[StageGraph]
+    ) -> list[np.ndarray]:
+        """What each stage reads from the image (structure only, no graph features):
+        [0] = [polarity, fusion map 0 at the events] [N_0, 1 + c_0]; [i + 1] = fusion map i + 1
+        sampled at stage i's nodes, before pooling [N_i, c_{i+1}] (DAGr's order)."""
+        w_, h_ = self.params.width, self.params.height
+        g0 = graphs[0]
+        out = [
+            np.concatenate(
+                [
+                    events["p"].astype(np.float32)[:, None],
+                    sample_nodes(fusion_maps[0], g0.pos_norm, w_, h_, g0.batch),
+                ],
+                axis=1,
+            )
+        ]
+        for i, g in enumerate(graphs[: len(self.stages)]):
+            if g.pool is None:
+                break
+            out.append(sample_nodes(fusion_maps[i + 1], g.pos_norm, w_, h_, g.batch))
+        return out
+
     def run(
         self,
         events: np.ndarray,
@@ -402,20 +425,12 @@ class GraphNetwork:
         p = self.params
         w_, h_ = p.width, p.height
         graphs = self.structure(events) if structure is None else structure
-        counts = {"events": int(events.shape[0])}
-        g0 = graphs[0]
-        x = np.concatenate(
-            [
-                events["p"].astype(np.float32)[:, None],
-                sample_nodes(fusion_maps[0], g0.pos_norm, w_, h_, g0.batch),
-            ],
-            axis=1,
-        )
+        counts = structure_counts(events, self.stages, graphs)
+        samples = self.image_samples(events, fusion_maps, graphs)
+        x = samples[0]
         outputs: list[GraphState] = []
         for i, (st, g) in enumerate(zip(self.stages, graphs)):
             pos, src, dst = g.pos, g.src, g.dst
-            counts[f"nodes.{st.name}"] = int(pos.shape[0])
-            counts[f"edges.{st.name}"] = int(src.shape[0])
             xin = np.concatenate([x, g.pos_norm[:, :2]], axis=1)
             terms = (
                 edge_terms(pos, src, dst, st.conv_a, w_, h_)
@@ -431,10 +446,9 @@ class GraphNetwork:
             outputs.append(GraphState(pos, out, src, dst, g.pos_norm, g.batch))
             if g.pool is None:
                 break
-            x = np.concatenate(
-                [out, sample_nodes(fusion_maps[i + 1], g.pos_norm, w_, h_, g.batch)], axis=1
+            x = reduce_features(
+                np.concatenate([out, samples[i + 1]], axis=1), g.pool, st.pool_reduce
             )
-            x = reduce_features(x, g.pool, st.pool_reduce)
         scale1, scale2 = outputs[3], outputs[4]
         det = [
             self._det_map(s, head, hw)
@@ -442,20 +456,25 @@ class GraphNetwork:
         ]
         return GraphOutput(scale1, scale2, det, counts, outputs)
 
-    def _det_map(self, state: GraphState, head: DetHead, hw: tuple[int, int]) -> np.ndarray:
-        """Dense detection map of one scale: float32 [5 + K, h, w] (DetHead, dense_map).
-
-        A batched state (``state.batch`` with frames > 0) gives the published [B, 5 + K, h, w].
-        """
+    def dense_det(self, state: GraphState, y: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+        """Per-node head outputs y [N, 5 + K] written into the dense map of a scale [5 + K, h, w]
+        (or [B, 5 + K, h, w] for a batched state; zeros where no node)."""
         hh, ww = hw
-        p = self.params
         batch = state.batch
         if batch is not None and (batch.size == 0 or int(batch.max()) == 0):
             batch = None
         n_frames = 1 if batch is None else int(batch.max()) + 1
         if state.pos.shape[0] == 0:
-            shape = (head.channels, hh, ww) if batch is None else (n_frames, head.channels, hh, ww)
+            shape = (y.shape[1], hh, ww) if batch is None else (n_frames, y.shape[1], hh, ww)
             return np.zeros(shape, np.float32)
+        cells = dense_cells(state.pos, (ww, hh), self.params.width, self.params.height)
+        return dense_map(y.astype(np.float32), cells, hw, batch, n_frames)
+
+    def _det_map(self, state: GraphState, head: DetHead, hw: tuple[int, int]) -> np.ndarray:
+        """Dense detection map of one scale: float32 [5 + K, h, w] (DetHead, `dense_det`)."""
+        if state.pos.shape[0] == 0:
+            return self.dense_det(state, np.zeros((0, head.channels), np.float32), hw)
+        p = self.params
         pos, src, dst = state.pos, state.src, state.dst
         cache: dict[tuple, object] = {}
 
@@ -474,5 +493,13 @@ class GraphNetwork:
         y = np.concatenate(
             [conv(r, head.reg_pred), conv(r, head.obj_pred), conv(c, head.cls_pred)], 1
         )
-        cells = dense_cells(pos, (ww, hh), p.width, p.height)
-        return dense_map(y.astype(np.float32), cells, hw, batch, n_frames)
+        return self.dense_det(state, y, hw)
+
+
+def structure_counts(events: np.ndarray, stages: list[Stage], graphs: list[StageGraph]) -> dict:
+    """Events, and nodes and edges per stage, of a window's structure."""
+    counts = {"events": int(events.shape[0])}
+    for st, g in zip(stages, graphs):
+        counts[f"nodes.{st.name}"] = int(g.pos.shape[0])
+        counts[f"edges.{st.name}"] = int(g.src.shape[0])
+    return counts

@@ -138,6 +138,33 @@ class Bundle:
             "provenance": provenance,
         }
 
+    def graph_engine(self, engine: str = "numba", *, threads: int | None = None, providers=None):
+        """The graph branch on ``engine``: "numba" (`graph_network`) or "onnx" (the features on
+        graph.onnx in onnxruntime on ``providers``, runtime/graph/onnx_engine.py)."""
+        from eventad.runtime.graph.onnx_engine import GRAPH_ENGINES, OnnxGraphNetwork
+
+        if engine not in GRAPH_ENGINES:
+            raise InputError(
+                "--graph-engine", "unknown engine", expected=" or ".join(GRAPH_ENGINES), got=engine
+            )
+        net = self.graph_network()
+        if engine == "numba":
+            return net
+        if "graph.onnx" not in self.manifest["files"]:
+            raise InputError(
+                self.path / MANIFEST,
+                "this bundle has no graph.onnx (an older export): export or quantize it again "
+                "with this version, or use --graph-engine numba",
+                field="files",
+            )
+        return OnnxGraphNetwork(
+            net,
+            self.manifest["graph"],
+            self.file("graph.onnx"),
+            threads=threads,
+            providers=providers,
+        )
+
     def graph_network(self):
         """The numpy graph branch (eventad.runtime.graph.network.GraphNetwork)."""
         from eventad.runtime.graph.network import GraphNetwork
