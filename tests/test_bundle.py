@@ -19,22 +19,27 @@ def test_manifest_records_parity_and_files(tiny_bundle):
     b = load_bundle(tiny_bundle)
     m = b.manifest
     assert m["format"] == "eventad-bundle" and m["format_version"] == 1
-    assert set(m["files"]) == {"cnn.onnx", "head.onnx", "graph.npz"}
-    assert set(m["parity"]) == {"cnn", "head", "graph", "lut"}
+    assert set(m["files"]) == {"cnn.onnx", "head.onnx", "graph.npz", "graph.onnx"}
+    assert set(m["parity"]) == {"cnn", "head", "graph", "graph_onnx", "lut"}
     # parity against the float64 reference, per output, under the recorded derived gate
     # (export/parity.py: atol + rtol * max|ref|, rtol = 1024 eps32, atol = 8 eps32)
     gate = m["parity_gate"]
     assert gate["rtol"] == 1024 * EPS32 and gate["atol"] == 8 * EPS32
     outs = gate["outputs"]
-    assert {name.split(".")[0] for name in outs} == {"cnn", "head", "graph"}
+    assert {name.split(".")[0] for name in outs} == {"cnn", "head", "graph", "graph_onnx"}
     for name, o in outs.items():
         assert o["ok"] and o["max_abs_error"] <= o["bound"], name
         assert o["bound"] == gate["atol"] + gate["rtol"] * o["max_abs_ref"], name
         assert o["max_abs_ref"] > 0, name  # a non-trivial reference
-    for part in ("cnn", "head", "graph"):
+    for part in ("cnn", "head", "graph", "graph_onnx"):
         worst = max(o["max_abs_error"] for n, o in outs.items() if n.startswith(part + "."))
         assert m["parity"][part] == worst, part
-    assert m["precision"] == {"cnn.onnx": "fp32", "head.onnx": "fp32", "graph.npz": "fp32"}
+    assert m["precision"] == {
+        "cnn.onnx": "fp32",
+        "head.onnx": "fp32",
+        "graph.npz": "fp32",
+        "graph.onnx": "fp32",
+    }
     assert b.config.name == "tiny"
     for name in ("cnn.onnx", "head.onnx"):
         onnx.checker.check_model(str(tiny_bundle / name))

@@ -62,6 +62,17 @@ def test_eventad_checkpoint_exports_without_config_and_verifies(eventad_bundle, 
     assert result["stages"]["head"]["checks"]["obj_track_id"]["max_abs"] == 0
 
 
+def test_graph_onnx_engine_verifies_every_stage(eventad_bundle, capsys):
+    """The features on graph.onnx (onnxruntime CPU) pass every stage of seed0 as numba does."""
+    capsys.readouterr()
+    rc = main(["verify", str(eventad_bundle), str(SEED0), "--graph-engine", "onnx", "--json"])
+    result = _json(capsys)
+    assert rc == 0 and result["pass"] is True and result["graph_engine"] == "onnx"
+    assert set(result["stages"]) == ALL_STAGES
+    for name, stage in result["stages"].items():
+        assert stage["pass"], (name, stage)
+
+
 def test_dagr_checkpoint_exports_without_config(golden_sd, tmp_path, capsys):
     """DAGr's Checkpointer file (args, scheduler partial, numpy lrs) exports with exit 0; it has
     no anomaly head, so the stages before the head verify and the head is reported missing."""

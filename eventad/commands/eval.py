@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 
 from eventad.commands.events_arg import add_sort_events_argument
+from eventad.commands.graph_engine_arg import add_graph_engine_argument
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
 from eventad.commands.threads_arg import add_threads_argument, apply_threads
@@ -44,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)
+    add_graph_engine_argument(p)
     add_scoring_arguments(
         p,
         "object score: prob = softmax(logits)[1] (default); logit = the raw anomaly logit "
@@ -120,6 +122,7 @@ def run(args: argparse.Namespace) -> dict:
         score=args.score,
         published_eval=args.published_eval,
         sort_events=args.sort_events,
+        graph_engine=args.graph_engine,
     )
 
     from eventad.runtime.core.progress import from_args

@@ -7,6 +7,7 @@ import sys
 
 from eventad.commands.cadence import add_cadence_arguments, cadence
 from eventad.commands.events_arg import add_sort_events_argument
+from eventad.commands.graph_engine_arg import add_graph_engine_argument
 from eventad.commands.providers import add_providers_argument, apply_providers
 from eventad.commands.scoring import add_scoring_arguments
 from eventad.commands.threads_arg import add_threads_argument, apply_threads
@@ -32,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_sort_events_argument(p)
     add_threads_argument(p)
     add_providers_argument(p)
+    add_graph_engine_argument(p)
     add_scoring_arguments(
         p,
         "the rows' score: prob = softmax(logits)[1] (default, for alerts); logit = the raw "
@@ -106,7 +108,16 @@ def run(args: argparse.Namespace) -> dict:
         fps=args.fps,
         sort_events=args.sort_events,
     )
-    backend = OnnxBackend(bundle, threads=apply_threads(args))
+    if args.mode == "async" and args.graph_engine != "numba":
+        from eventad.runtime.core.errors import InputError
+
+        raise InputError(
+            "--graph-engine",
+            "the asynchronous runtime updates the graph incrementally on the CPU",
+            expected="numba with --mode async",
+            got=args.graph_engine,
+        )
+    backend = OnnxBackend(bundle, threads=apply_threads(args), graph_engine=args.graph_engine)
 
     def progress(i: int, n: int) -> None:
         if not (args.json or args.quiet):
@@ -136,6 +147,7 @@ def run(args: argparse.Namespace) -> dict:
     summary.update(
         bundle=str(args.bundle),
         config=cfg.name,
+        graph_engine=args.graph_engine,
         scores=args.out,
         latency=args.latency_out,
         score=args.score,

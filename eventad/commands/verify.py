@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from eventad.commands.graph_engine_arg import add_graph_engine_argument
+
 HELP = "compare a bundle stage by stage with outputs recorded from the training code"
 
 
@@ -26,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="run only this stage (repeatable; default: every stage with a reference file)",
     )
+    add_graph_engine_argument(p)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -44,13 +47,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         stages = {s: STAGES[s] for s in args.stage}
     bundle = load_bundle(args.bundle)
     ref = open_reference(args.reference)
-    result = verify_bundle(bundle, ref, factor=args.factor, stages=stages)
+    result = verify_bundle(
+        bundle, ref, factor=args.factor, stages=stages, graph_engine=args.graph_engine
+    )
     result["exit_code"] = 0 if result["pass"] else 1
     return result
 
 
 def format_human(result: dict[str, Any]) -> str:
-    lines = [f"reference: {result['reference']}  (float tolerance factor {result['factor']:g})"]
+    lines = [
+        f"reference: {result['reference']}  (float tolerance factor {result['factor']:g}, "
+        f"graph engine {result.get('graph_engine', 'numba')})"
+    ]
     for name, st in result["stages"].items():
         flag = "PASS" if st["pass"] else "FAIL"
         lines.append(f"{flag}  {name:16s} max_abs {st['max_abs']:.3g}  max_rel {st['max_rel']:.3g}")

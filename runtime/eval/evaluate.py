@@ -82,6 +82,7 @@ class EvaluateOptions:
     reset_every: int | None = None  # forget track states every k frames (published test: 6)
     published_eval: bool = False  # the published test script's batching/reset/ids (run_clip)
     sort_events: bool = False  # out-of-order events: sort stably by t (True) or fail the clip
+    graph_engine: str = "numba"  # graph features: numba kernels or graph.onnx ("onnx")
 
     def __post_init__(self) -> None:
         src = "EvaluateOptions"
@@ -104,6 +105,10 @@ class EvaluateOptions:
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise InputError(
                 src, "", field="threads", expected="None or an integer >= 1", got=repr(self.threads)
+            )
+        if self.graph_engine not in ("numba", "onnx"):
+            raise InputError(
+                src, "", field="graph_engine", expected="'numba' or 'onnx'", got=self.graph_engine
             )
         if not isinstance(self.warmup_frames, int) or self.warmup_frames < 0:
             raise InputError(
@@ -379,7 +384,12 @@ class ClipEvaluator:
         self.cfg = self.bundle.config
         self.opt = spec.options
         self.metrics = metric_options(self.opt.metrics, self.opt.score)
-        self.backend = OnnxBackend(self.bundle, threads=self.opt.threads, providers=spec.providers)
+        self.backend = OnnxBackend(
+            self.bundle,
+            threads=self.opt.threads,
+            providers=spec.providers,
+            graph_engine=self.opt.graph_engine,
+        )
         self.warm = False
         self.open_s = time.perf_counter() - t0
 

@@ -53,7 +53,9 @@ class Backend(Protocol):
         self, events: np.ndarray, fusion_maps: list[np.ndarray], batch: np.ndarray | None = None
     ) -> GraphOutput:
         """Events of a window -> graph outputs. With ``batch`` (frame index per event), several
-        windows as one published-style batch; the maps are then [B, C, h, w]."""
+        windows as one published-style batch; the maps are then [B, C, h, w]. A backend that
+        also has ``structure(events, batch)`` gets it back as ``graph(..., structure=)``: the
+        loop builds the next chunk's structure beside this chunk's features."""
 
     def head(
         self, feats: np.ndarray, boxes: np.ndarray, h_event: np.ndarray, h_box: np.ndarray
@@ -137,12 +139,13 @@ def run_clip(
     only track ids 1..max_objects are scored. Default: one frame at a time, one continuous
     stream, any positive track id (the ``max_objects`` lowest of a frame).
 
-    ``pipeline``: preprocess and CNN of the next frame (batch) run on a second thread while
-    this one's graph, objects and head run (onnxruntime and the numba kernels release the GIL),
-    so the frame period approaches the slowest stage instead of the sum. The arithmetic is the
-    same either way, so the rows are identical; latency ``total`` is then measured from the
-    start of a frame's preprocessing to the end of its head step (waiting included) and
-    ``period`` is the wall time between consecutive frames' results."""
+    ``pipeline``: preprocess, CNN and graph structure of the next frame (batch) run on a second
+    thread while this one's graph features, objects and head run (onnxruntime and the numba
+    kernels release the GIL), so the frame period approaches the slowest stage instead of the
+    sum. The arithmetic is the same either way, so the rows are identical; latency ``total`` is
+    then measured from the start of a frame's preprocessing to the end of its head step (waiting
+    included), ``graph`` is the structure's time plus the features', and ``period`` is the wall
+    time between consecutive frames' results."""
     check_score_mode(score)
     if reset_every is not None and (not isinstance(reset_every, int) or reset_every < 1):
         raise InputError("reset_every", "", expected="None or an integer >= 1", got=reset_every)
@@ -155,13 +158,17 @@ def run_clip(
     states = TrackStates.from_config(cfg)
     chunks = [list(range(i0, min(i0 + chunk, len(times)))) for i0 in range(0, len(times), chunk)]
 
-    def prepare(frames: list[int]) -> tuple[list, tuple[float, float, float]]:
-        """Preprocess + CNN of a chunk: (images, (preprocess start, CNN start, CNN end))."""
+    def prepare(frames: list[int]) -> tuple[list, Prepared]:
+        """Preprocess + CNN of a chunk, and its graph structure where the backend builds it
+        apart from the features (`Prepared`)."""
         t0 = time.perf_counter()
         inputs = [preprocess_image(clip.frame(i), img) for i in frames]
         t1 = time.perf_counter()
         images = [backend.image(x) for x in inputs]
-        return images, (t0, t1, time.perf_counter())
+        t2 = time.perf_counter()
+        windows = frame_windows(clip.events, times, frames, cfg.graph.window_us)
+        structure = chunk_structure(backend, windows)
+        return images, Prepared(t0, t1, t2, windows, structure, time.perf_counter() - t2)
 
     start_all = time.perf_counter()
     last_done = start_all
@@ -207,7 +214,7 @@ def _frames_step(
     res: ClipResult,
     states: TrackStates,
     images: list,
-    stamps: tuple[float, float, float],
+    stamps: Prepared,
     last_done: float,
     *,
     times: np.ndarray,
@@ -220,21 +227,16 @@ def _frames_step(
 ) -> float:
     """Graph, objects, head and rows of one chunk of frames whose CNN outputs are ``images``;
     appends to ``res`` and returns the time the chunk finished."""
-    g, a = cfg.graph, cfg.anomaly
+    a = cfg.anomaly
     width, height = cfg.sensor.width, cfg.sensor.height
-    ev_t = clip.events["t"]
-    t0, t1, t_cnn = stamps  # preprocess start, CNN start, CNN end (maybe on the other thread)
+    t0, t1, t_cnn = stamps.t_preprocess, stamps.t_cnn, stamps.t_cnn_end  # maybe the other thread
     t2 = time.perf_counter()  # the graph starts now (after waiting for the CNN, if pipelined)
     n = len(frames)
-    windows = []
-    for i in frames:
-        lo = np.searchsorted(ev_t, times[i] - g.window_us, side="right")
-        hi = np.searchsorted(ev_t, times[i], side="right")
-        windows.append(clip.events[lo:hi])
+    windows = stamps.windows
     if n == 1:
-        outs = [backend.graph(windows[0], images[0][0])]
+        outs = [graph_with(backend, windows[0], images[0][0], stamps.structure)]
     else:
-        outs = batched_graph(backend, windows, [m for m, _ in images])
+        outs = batched_graph(backend, windows, [m for m, _ in images], stamps.structure)
     t3 = time.perf_counter()
     for b, i in enumerate(frames):
         if reset_every is not None and i % reset_every == 0:
@@ -278,7 +280,7 @@ def _frames_step(
         shared = {  # a batch's preprocessing, CNN and graph time, shared by its frames
             "preprocess": (t1 - t0) / n,
             "cnn": (t_cnn - t1) / n,
-            "graph": (t3 - t2) / n,
+            "graph": (t3 - t2 + stamps.structure_s) / n,  # structure (maybe ahead) + features
         }
         lat = {**shared, "objects": t4 - t3b, "head": t5 - t4}
         done = time.perf_counter()
@@ -292,17 +294,73 @@ def _frames_step(
     return last_done
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """What the one-ahead step made for a chunk of frames: time stamps (preprocess start, CNN
+    start, CNN end; perf_counter s), the frames' event windows, their graph structure (None
+    where the backend builds it with the features) and how long the structure took (s)."""
+
+    t_preprocess: float
+    t_cnn: float
+    t_cnn_end: float
+    windows: list[np.ndarray]
+    structure: list | None
+    structure_s: float
+
+
+def frame_windows(
+    events: np.ndarray, times: np.ndarray, frames: list[int], window_us: int
+) -> list[np.ndarray]:
+    """The events of (t_i - window_us, t_i] for each frame i (time-sorted events)."""
+    ev_t = events["t"]
+    out = []
+    for i in frames:
+        lo = np.searchsorted(ev_t, times[i] - window_us, side="right")
+        hi = np.searchsorted(ev_t, times[i], side="right")
+        out.append(events[lo:hi])
+    return out
+
+
+def chunk_structure(backend: Backend, windows: list[np.ndarray]) -> list | None:
+    """The graph structure of a chunk's windows (one window, or one batch of several) by the
+    backend's ``structure`` (None if it has none: it builds the structure in ``graph``)."""
+    structure = getattr(backend, "structure", None)
+    if structure is None:
+        return None
+    if len(windows) == 1:
+        return structure(windows[0])
+    return structure(np.concatenate(windows), window_batch(windows))
+
+
+def window_batch(windows: list[np.ndarray]) -> np.ndarray:
+    """Frame index of each event of the concatenated windows, int64."""
+    return np.repeat(np.arange(len(windows), dtype=np.int64), [len(w) for w in windows])
+
+
+def graph_with(backend: Backend, events, fusion_maps, structure, batch=None) -> GraphOutput:
+    """``backend.graph`` with a prepared structure where there is one."""
+    if structure is None:
+        if batch is None:
+            return backend.graph(events, fusion_maps)
+        return backend.graph(events, fusion_maps, batch=batch)
+    return backend.graph(events, fusion_maps, batch=batch, structure=structure)
+
+
 def batched_graph(
-    backend: Backend, windows: list[np.ndarray], maps: list[list[np.ndarray]]
+    backend: Backend,
+    windows: list[np.ndarray],
+    maps: list[list[np.ndarray]],
+    structure: list | None = None,
 ) -> list[GraphOutput]:
     """Several frame windows as one graph batch (the published test script), split per frame.
 
     ``maps[b]``: frame b's 5 fusion maps [C, h, w]. Per-frame outputs keep the nodes whose
-    ``batch`` is b (a node merged across frames belongs to its last member's frame, as in DAGr)."""
+    ``batch`` is b (a node merged across frames belongs to its last member's frame, as in DAGr).
+    ``structure``: the batch's (`chunk_structure`), or None to build it here."""
     events = np.concatenate(windows)
-    batch = np.repeat(np.arange(len(windows), dtype=np.int64), [len(w) for w in windows])
+    batch = window_batch(windows)
     stacked = [np.stack([m[level] for m in maps]) for level in range(len(maps[0]))]
-    out = backend.graph(events, stacked, batch=batch)
+    out = graph_with(backend, events, stacked, structure, batch=batch)
     per_frame = []
     for b, w in enumerate(windows):
 
@@ -324,17 +382,26 @@ def batched_graph(
 
 
 class OnnxBackend:
-    """onnxruntime sessions for cnn.onnx and head.onnx, numpy for the graph layers."""
+    """onnxruntime sessions for cnn.onnx and head.onnx; the graph layers on numba (numpy
+    runtime) or, with ``graph_engine="onnx"``, graph.onnx in onnxruntime."""
 
-    def __init__(self, bundle, threads: int | None = None, providers=None) -> None:
+    def __init__(
+        self, bundle, threads: int | None = None, providers=None, graph_engine: str = "numba"
+    ) -> None:
         """``providers``: runtime/onnx/sessions.py spec or ProviderChoice (None: the process default,
-        CPU unless ``--providers`` set it); int8 QDQ files get the CPU rewrite there."""
+        CPU unless ``--providers`` set it); int8 QDQ files get the CPU rewrite there.
+        ``graph_engine``: "numba" or "onnx" (`Bundle.graph_engine`); the structure is numpy
+        either way, and ``gnn`` stays the numpy GraphNetwork (the async loop's)."""
         from eventad.runtime.onnx.sessions import create_session
 
         kw = {"threads": threads, "providers": providers}
         self.cnn = create_session(bundle.file("cnn.onnx"), **kw)
         self.head_sess = create_session(bundle.file("head.onnx"), **kw)
         self.gnn = bundle.graph_network()
+        self.graph_engine = graph_engine
+        self.graph_branch = (
+            self.gnn if graph_engine == "numba" else bundle.graph_engine(graph_engine, **kw)
+        )
         self._cnn_out = [o.name for o in self.cnn.get_outputs()]
 
     def image(self, frame):
@@ -343,9 +410,14 @@ class OnnxBackend:
         det = [outs[f"det{i}"][0] for i in range(2)]
         return maps, det
 
-    def graph(self, events, fusion_maps, batch=None):
-        structure = None if batch is None else self.gnn.structure(events, batch)
-        return self.gnn.run(events, fusion_maps, structure)
+    def structure(self, events, batch=None):
+        """The window's (or batch's) per-stage graphs (numpy; runs beside the features)."""
+        return self.gnn.structure(events, batch)
+
+    def graph(self, events, fusion_maps, batch=None, structure=None):
+        if structure is None and batch is not None:
+            structure = self.gnn.structure(events, batch)
+        return self.graph_branch.run(events, fusion_maps, structure)
 
     def head(self, feats, boxes, h_event, h_box):
         risk, logits, he, hb = self.head_sess.run(

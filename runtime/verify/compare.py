@@ -187,22 +187,31 @@ def compare_edge_sets(name: str, src: np.ndarray, dst: np.ndarray, ref: np.ndarr
     return Check(name, missing == 0 and extra == 0, float(missing + extra), 0.0, 0.0, detail)
 
 
-Stage = Callable[[Any, Reference, float], StageResult]
+Stage = Callable[[Any, Reference, float, str], StageResult | None]
 
 
 def verify_bundle(
-    bundle: Any, reference: Reference, *, factor: float = 10.0, stages: dict[str, Stage]
+    bundle: Any,
+    reference: Reference,
+    *,
+    factor: float = 10.0,
+    stages: dict[str, Stage],
+    graph_engine: str = "numba",
 ) -> dict[str, Any]:
-    """Run every stage whose reference file is present. JSON: {"stages": {...}, "pass": bool}."""
+    """Run every stage whose reference file is present. JSON: {"stages": {...}, "pass": bool}.
+
+    ``graph_engine``: the graph features' engine ("numba" or "onnx": graph.onnx in
+    onnxruntime); the structure is the numpy one either way."""
     results: dict[str, Any] = {}
     for name, stage in stages.items():
-        res = stage(bundle, reference, factor)
+        res = stage(bundle, reference, factor, graph_engine)
         if res is None:  # the stage's reference file is absent
             continue
         results[name] = res.to_dict()
     return {
         "reference": str(reference.path),
         "factor": factor,
+        "graph_engine": graph_engine,
         "stages": results,
         "pass": bool(results) and all(r["pass"] for r in results.values()),
     }

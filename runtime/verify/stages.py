@@ -29,13 +29,15 @@ def reference_events(x, y, t, p) -> np.ndarray:
     return ev
 
 
-def _backend(bundle):
+def _backend(bundle, graph_engine: str = "numba"):
     from eventad.runtime.loops.batch import OnnxBackend
 
-    return OnnxBackend(bundle, threads=1)
+    return OnnxBackend(bundle, threads=1, graph_engine=graph_engine)
 
 
-def stage_preprocess(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_preprocess(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """Raw BGR frame -> the CNN input tensor (resize, channel order, scaling)."""
     if "cnn" not in ref.files:
         return None
@@ -52,7 +54,9 @@ def stage_preprocess(bundle, ref: Reference, factor: float) -> StageResult | Non
     return res
 
 
-def stage_cnn(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_cnn(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """The reference's CNN input -> fusion maps feat0..4 and the YOLOX CNN head outputs."""
     if "cnn" not in ref.files:
         return None
@@ -79,7 +83,9 @@ def _graph_events(ref: Reference) -> np.ndarray:
     return reference_events(x, y, t, p)
 
 
-def stage_graph_structure(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_graph_structure(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """Events -> stage-1 edges (as sets, exactly) and every pooling assignment (exactly)."""
     if "graph" not in ref.files:
         return None
@@ -105,7 +111,9 @@ def stage_graph_structure(bundle, ref: Reference, factor: float) -> StageResult 
     return res
 
 
-def stage_graph_layers(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_graph_layers(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """Events + the reference's image maps -> every graph layer's node features."""
     if "graph" not in ref.files or "cnn" not in ref.files:
         return None
@@ -113,7 +121,7 @@ def stage_graph_layers(bundle, ref: Reference, factor: float) -> StageResult | N
     maps = [need(zc, ref.files["cnn"], f"feat{i}")[0][0] for i in range(5)]
     z = ref.arrays("graph")
     res = StageResult("graph_layers")
-    gnn = bundle.graph_network()
+    gnn = bundle.graph_engine(graph_engine, threads=1)
     out = gnn.run(_graph_events(ref), maps)
     for name, state in zip(LAYERS, out.stages):
         (want,) = need(z, ref.files["graph"], f"{name}.out_x")
@@ -158,7 +166,9 @@ def _objects_case(ref: Reference, z, prefix: str, nodes_prefix: str, cfg, factor
     return checks
 
 
-def stage_objects(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_objects(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """Last-layer nodes + boxes -> EventAD's per-track feature slots and skipped boxes."""
     if "objects" not in ref.files:
         return None
@@ -199,7 +209,9 @@ def _scored(backend, frames, cfg, reset_every):
     return frame, ids, logits
 
 
-def stage_head(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_head(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """A sequence of frames' feature slots + boxes -> scored objects and their logits."""
     if "head" not in ref.files:
         return None
@@ -219,7 +231,7 @@ def stage_head(bundle, ref: Reference, factor: float) -> StageResult | None:
             ),
         )
     )
-    backend = _backend(bundle)
+    backend = _backend(bundle, graph_engine)
     frames = _frames_of(bf, bbox, bbox_batch)
     frame, ids, logits = _scored(backend, frames, cfg, None)
     obj_frame, obj_ids, want = need(z, src, "obj_frame", "obj_track_id", "logits")
@@ -240,7 +252,9 @@ def stage_head(bundle, ref: Reference, factor: float) -> StageResult | None:
     return res
 
 
-def stage_e2e(bundle, ref: Reference, factor: float) -> StageResult | None:
+def stage_e2e(
+    bundle, ref: Reference, factor: float, graph_engine: str = "numba"
+) -> StageResult | None:
     """Collated loader output of consecutive frames -> out4, feature slots and logits, with the
     frames as one graph batch (`--published-eval`)."""
     if "e2e" not in ref.files:
@@ -265,7 +279,7 @@ def stage_e2e(bundle, ref: Reference, factor: float) -> StageResult | None:
     ints = (pos * scale + np.float32(1e-3)).astype(np.int64)  # the peer's own de-normalisation
     events = reference_events(ints[:, 0], ints[:, 1], ints[:, 2], x[:, 0])
     res = StageResult("e2e")
-    backend = _backend(bundle)
+    backend = _backend(bundle, graph_engine)
     n_frames = image.shape[0]
     images = [
         backend.image(np.ascontiguousarray(image[b : b + 1], np.float32)) for b in range(n_frames)
@@ -284,7 +298,7 @@ def stage_e2e(bundle, ref: Reference, factor: float) -> StageResult | None:
                 res.checks.append(compare_exact(f"{pool}.cluster", got, z[key]))
                 break
             res.checks.append(compare_exact(f"{pool}.cluster", got, z[key]))
-    out = backend.gnn.run(events, stacked, structure)
+    out = backend.graph_branch.run(events, stacked, structure)
     last = out.scale2
     want_x, want_pos, want_batch = need(z, src, "out4.x", "out4.pos", "out4.batch")
     res.checks.append(compare_exact("out4.batch", last.batch, want_batch))
