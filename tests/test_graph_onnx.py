@@ -35,7 +35,7 @@ from eventad.runtime.graph.onnx_inputs import graph_feeds, level_specs
 from eventad.runtime.graph.spline import edge_attributes, spline_basis
 from eventad.runtime.graph.voxel_pooling import reduce_features
 from tests.conftest import random_events
-from tests.test_graph_parity import _maps
+from tests.test_graph_parity import _maps, batched_window
 from tests.tolerance import EPS32, assert_close_max, graph_rtol
 
 
@@ -103,17 +103,7 @@ def test_op_set_is_the_whitelist(config):
 def test_onnx_equals_numba_at_every_stage(baked, frames):
     cfg, net, onnx_net, section = baked
     rng = np.random.default_rng(7 + frames)
-    w, h = cfg.sensor.width, cfg.sensor.height
-    per = [random_events(rng, 6000 // frames, w, h) for _ in range(frames)]
-    events = np.concatenate(per)
-    batch = np.repeat(np.arange(frames), [e.size for e in per]) if frames > 1 else None
-    graphs = build_structure(
-        events,
-        GraphParams.from_config(cfg),
-        net.pool_grids,
-        time_window_us=cfg.graph.time_window_us,
-        batch=batch,
-    )
+    events, _, graphs = batched_window(cfg, net, rng, frames, 6000)
     maps = _maps(cfg, rng, frames)
     maps = maps if frames > 1 else [m[0] for m in maps]
     ref = net.run(events, maps, graphs)
@@ -263,3 +253,75 @@ def test_graph_engine_onnx_needs_graph_onnx(tiny_bundle, tmp_path):
         b.graph_engine("onnx")
     with pytest.raises(InputError, match="--graph-engine"):
         b.graph_engine("tensorrt")
+
+
+@pytest.mark.parametrize("published_eval", [False, True])
+def test_run_and_eval_with_the_onnx_engine(tiny_bundle, published_eval):
+    """The batch loop (run) and evaluate_bundle (eval) with graph.onnx: the same rows, scores
+    within twice `prob_bound` of the model's weights (two float32 paths of one model, as
+    tests/test_realtime.py), pipelined rows identical to serial ones (same kernels)."""
+    from eventad.export.model import build_model
+    from eventad.runtime.eval.evaluate import EvaluateOptions, evaluate_bundle
+    from eventad.runtime.loops.batch import OnnxBackend, run_clip
+    from eventad.runtime.model.bundle import load_bundle
+    from tests.conftest import synthetic_clip
+    from tests.test_evaluate import LabelledClip
+    from tests.tolerance import max_abs_error, prob_bound, weights_rtol
+
+    b = load_bundle(tiny_bundle)
+    clip = synthetic_clip(n_frames=7)
+    runs = {}
+    for engine in ("numba", "onnx"):
+        backend = OnnxBackend(b, threads=1, graph_engine=engine)
+        runs[engine] = run_clip(clip, backend, b.config, published_eval=published_eval)
+    serial = run_clip(
+        clip,
+        OnnxBackend(b, threads=1, graph_engine="onnx"),
+        b.config,
+        pipeline=False,
+        published_eval=published_eval,
+    )
+    assert serial.rows == runs["onnx"].rows
+    key = [(r["frame"], r["track_id"]) for r in runs["numba"].rows]
+    assert key == [(r["frame"], r["track_id"]) for r in runs["onnx"].rows] and len(key) > 0
+    s_ref = np.array([r["score"] for r in runs["numba"].rows])
+    s_onnx = np.array([r["score"] for r in runs["onnx"].rows])
+    bound = 2 * prob_bound(s_ref, weights_rtol(build_model(b.config, seed=0)))
+    assert max_abs_error(s_onnx, s_ref) <= bound
+    if published_eval:
+        return
+    clips = [LabelledClip(n_frames=5, seed=0), LabelledClip(n_frames=5, seed=1, anomaly=False)]
+    res = {
+        e: evaluate_bundle(
+            tiny_bundle, None, "test", EvaluateOptions(threads=1, graph_engine=e), clips=clips
+        )
+        for e in ("numba", "onnx")
+    }
+    for a, c in zip(res["numba"]["clips"], res["onnx"]["clips"], strict=True):
+        for tid, tr in a["tracks"].items():
+            got = np.array(c["tracks"][tid]["score"])
+            assert max_abs_error(got, tr["score"]) <= 2 * prob_bound(
+                np.array(tr["score"]), weights_rtol(build_model(b.config, seed=0))
+            )
+
+
+def test_cli_graph_engine_flags(tiny_bundle, tmp_path, capsys):
+    """`eventad run --graph-engine onnx` runs and says so; async refuses it (exit 2)."""
+    import json
+
+    from eventad.cli import main
+    from eventad.sim.writer import ClipOptions, simulate_clip, write_clip
+
+    clip = write_clip(
+        simulate_clip(ClipOptions(scenario="normal", seed=0, n_frames=3)), tmp_path / "c"
+    )
+    capsys.readouterr()
+    assert main(["run", str(tiny_bundle), str(clip), "--graph-engine", "onnx", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["graph_engine"] == "onnx"
+    argv = ["run", str(tiny_bundle), str(clip), "--graph-engine", "onnx", "--mode", "async"]
+    assert main([*argv, "--json"]) == 2
+    assert "--graph-engine" in capsys.readouterr().out
+    for cmd in ("eval", "verify"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        assert "--graph-engine" in capsys.readouterr().out

@@ -58,14 +58,11 @@ def _maps(cfg, rng, frames: int) -> list[np.ndarray]:
     ]
 
 
-@pytest.mark.parametrize("frames", [1, 3])
-@pytest.mark.parametrize("config", ["tiny", "paper"])
-def test_numpy_graph_equals_torch(config, frames, rng):
-    """Every stage of the numpy runtime equals the torch reference on one window or a batch of
-    windows (DAGr's batched pooling: frames share voxels through the t/T = 1 voxel)."""
-    cfg, branch, _, net = _setup(config, rng)
+def batched_window(cfg, net, rng, frames: int, n_events: int):
+    """(events, batch or None, structure) of ``frames`` random windows of n_events / frames
+    events each, as one batch (one window: batch None)."""
     w, h = cfg.sensor.width, cfg.sensor.height
-    per = [random_events(rng, 4000 // frames, w, h) for _ in range(frames)]
+    per = [random_events(rng, n_events // frames, w, h) for _ in range(frames)]
     events = np.concatenate(per)
     batch = np.repeat(np.arange(frames), [e.size for e in per]) if frames > 1 else None
     graphs = build_structure(
@@ -75,6 +72,16 @@ def test_numpy_graph_equals_torch(config, frames, rng):
         time_window_us=cfg.graph.time_window_us,
         batch=batch,
     )
+    return events, batch, graphs
+
+
+@pytest.mark.parametrize("frames", [1, 3])
+@pytest.mark.parametrize("config", ["tiny", "paper"])
+def test_numpy_graph_equals_torch(config, frames, rng):
+    """Every stage of the numpy runtime equals the torch reference on one window or a batch of
+    windows (DAGr's batched pooling: frames share voxels through the t/T = 1 voxel)."""
+    cfg, branch, _, net = _setup(config, rng)
+    events, batch, graphs = batched_window(cfg, net, rng, frames, 4000)
     maps = _maps(cfg, rng, frames)
     out = net.run(events, maps if frames > 1 else [m[0] for m in maps], graphs)
     with torch.no_grad():
