@@ -15,7 +15,8 @@ scatter is needed (docs/graph_onnx.md):
     max / mean pooling: masked ReduceMax / ReduceSum over the two padded pooling tables.
 
 Ops: MatMul, Add, Mul, Div, Relu, Concat, Gather, Reshape, Unsqueeze, Cast, Where, ReduceSum,
-ReduceMax (`GRAPH_OPS`; all parsed by TensorRT 8.5+ without plugins), opset 17, int32 indices.
+ReduceMax (`GRAPH_OPS`; all parsed by TensorRT 8.5+ without plugins), opset 17, int32 indices;
+the int8 variant (quantize/graph_qdq.py) adds QuantizeLinear / DequantizeLinear (`GRAPH_QDQ_OPS`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ GRAPH_OPS = frozenset(
         "ReduceMax",
     }
 )
+QDQ_OPS = frozenset({"QuantizeLinear", "DequantizeLinear"})  # the int8 graph.onnx adds these
+GRAPH_QDQ_OPS = GRAPH_OPS | QDQ_OPS  # the whitelist of `eventad quantize`'s graph.onnx
 MIN_TENSORRT = "8.5"  # every op above, dynamic shapes via optimization profiles
 NEG_FILL = float(np.finfo(np.float32).min)  # masked slots of a max (every group has a member)
 DET_PARTS = ("stem", "cls_conv", "cls_pred", "reg_conv", "reg_pred", "obj_pred")

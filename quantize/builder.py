@@ -1,8 +1,9 @@
 """Build int8 candidate bundles from an fp32 bundle and its calibration, with any layers float.
 
 `Int8Builder` prepares once (quant_pre_process of cnn.onnx and head.onnx, calibration ranges
-cached per model, graph activation ranges from the observers) and then writes a complete,
-checksummed bundle for any set of float layers (`build`), measures per-output agreement
+cached per model, graph activation ranges from the observers, graph.onnx's input sizes on the
+calibration windows) and then writes a complete, checksummed bundle for any set of float
+layers (`build`: cnn.onnx, head.onnx, graph.npz and its QDQ graph.onnx), measures per-output agreement
 (`compare`), per-layer sensitivity (`sensitivity`) and fp32 vs int8 times (`timings`).
 """
 
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from eventad.export.graph_onnx import write_graph_onnx
 from eventad.quantize.accuracy import (
     OutputStats,
     compare_runs,
@@ -29,6 +31,8 @@ from eventad.quantize.accuracy import (
 )
 from eventad.quantize.calibration import FeedReader, Recording, frame_reader, head_reader
 from eventad.quantize.graph_int8 import graph_layer_names, quantize_graph
+from eventad.quantize.graph_qdq import build_qdq_graph_onnx
+from eventad.quantize.graph_shapes import profile_shapes, shape_stats
 from eventad.quantize.head_int8 import HEAD_OP_TYPES, head_spec
 from eventad.quantize.onnx_int8 import QdqSpec, preprocess, quantize_qdq, weighted_layers
 from eventad.quantize.options import QuantOptions
@@ -37,6 +41,7 @@ from eventad.runtime.model.bundle import MANIFEST, Bundle, load_bundle, new_bund
 
 COMPONENTS = ("cnn", "head", "graph")
 FILES = {"cnn": "cnn.onnx", "head": "head.onnx", "graph": "graph.npz"}
+GRAPH_ONNX = "graph.onnx"  # the graph's feature path for TensorRT (quantize/graph_qdq.py)
 _COPIED_KEYS = ("config", "sensor", "frame", "cnn", "head", "parity", "macs", "tools", "source")
 
 
@@ -108,6 +113,7 @@ class Int8Builder:
         }
         self.arrays = fp32.graph_arrays()
         self.graph_meta = fp32.manifest["graph"]
+        self.shape_stats = shape_stats(calib.graph_dims)  # graph.onnx's, calibration windows
         self.layers = {
             "cnn": list(self.nodes["cnn"]),
             "head": list(self.nodes["head"]),
@@ -195,9 +201,14 @@ class Int8Builder:
             arrays, meta = self.graph_int8(floats)
             with open(draft.path("graph.npz", meta["precision"]), "wb") as fh:
                 np.savez(fh, **arrays)
+            model, section, _ = build_qdq_graph_onnx(arrays, meta)  # QDQ where graph.npz is int8
+            section["shapes"] = profile_shapes(model, self.shape_stats)
+            section["shape_stats"] = self.shape_stats
+            write_graph_onnx(model, draft.path("graph.onnx", section["precision"]))
             fm = self.fp32.manifest
             draft.manifest.update({k: copy.deepcopy(fm[k]) for k in _COPIED_KEYS if k in fm})
             draft.manifest["graph"] = meta
+            draft.manifest["graph_onnx"] = section
             digest = hashlib.sha256((self.fp32.path / MANIFEST).read_bytes()).hexdigest()
             draft.manifest["source"] = {
                 **copy.deepcopy(fm.get("source") or {}),
@@ -213,6 +224,8 @@ class Int8Builder:
                 "cnn": "onnxruntime quantize_static, QDQ",
                 "head": "onnxruntime quantize_static, QDQ on Gemm/MatMul, gates float",
                 "graph": "eventad int8 LUT/kernels",
+                "graph_onnx": "QDQ: per-tensor activations (the graph kernels' scales), int8 "
+                "weights per output column (axis 1), float where graph.npz is float",
             }
             draft.manifest.update(extra_manifest or {})
         return out

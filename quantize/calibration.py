@@ -10,7 +10,8 @@ the fp32 bundle, so every model sees exactly the inputs the runtime gives it:
 - head.onnx: the object features, boxes and recurrent states of every frame with objects (the
   states come from running the frames in order);
 - graph layers: the inputs of every fp32 spline convolution on the frames' event windows
-  (`eventad.quantize.graph_int8.ActivationObserver`).
+  (`eventad.quantize.graph_int8.ActivationObserver`), and the sizes of graph.onnx's inputs
+  for every window (`eventad.quantize.graph_shapes`: trtexec's shape profile).
 Frames per clip: ``calib_frames`` spread evenly over the clips, each clip's share a contiguous
 block centred in the clip (hidden states start at zero at the block's first frame, as at the
 start of a clip).
@@ -187,6 +188,7 @@ class Recording:
     windows: list[tuple[np.ndarray, list[np.ndarray]]] = field(default_factory=list)
     observers: dict[str, Any] = field(default_factory=dict)
     clips: list[dict[str, Any]] = field(default_factory=list)
+    graph_dims: list[dict[str, int]] = field(default_factory=list)  # graph.onnx's, per window
 
     @property
     def n_frames(self) -> int:
@@ -197,10 +199,18 @@ class RecordingBackend:
     """An fp32 OnnxBackend that keeps every model input (graph: up to ``keep_windows``)."""
 
     def __init__(
-        self, base: OnnxBackend, recording: Recording, graph_network=None, keep_windows: int = 8
+        self,
+        base: OnnxBackend,
+        recording: Recording,
+        graph_network=None,
+        keep_windows: int = 8,
+        shapes=None,
     ) -> None:
+        """``shapes``: a `graph_shapes.ShapeRecorder` that also measures every window's
+        graph.onnx input sizes into ``recording.graph_dims`` (None: not measured)."""
         self.base, self.rec, self.keep = base, recording, keep_windows
         self.gnn = graph_network if graph_network is not None else base.gnn
+        self.shapes = shapes
 
     def image(self, frame):
         self.rec.frames.append(frame.copy())
@@ -209,7 +219,12 @@ class RecordingBackend:
     def graph(self, events, fusion_maps):
         if len(self.rec.windows) < self.keep:
             self.rec.windows.append((events.copy(), [m.copy() for m in fusion_maps]))
-        return self.gnn.run(events, fusion_maps)
+        if self.shapes is None:
+            return self.gnn.run(events, fusion_maps)
+        graphs = self.gnn.structure(events)
+        self.shapes.add(self.gnn, events, fusion_maps, graphs)
+        self.rec.graph_dims = self.shapes.windows
+        return self.gnn.run(events, fusion_maps, graphs)
 
     def head(self, feats, boxes, h_event, h_box):
         self.rec.head_feeds.append(
@@ -231,19 +246,23 @@ def record(
     keep_windows: int = 8,
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
+    graph_shapes: bool = False,
 ) -> Recording:
-    """Run the fp32 bundle's loop over ``clip_slices`` and keep the models' inputs.
+    """Run the fp32 bundle's loop over ``clip_slices`` and keep the models' inputs
+    (``graph_shapes``: also graph.onnx's input sizes of every window, ``graph_dims``).
 
     ``progress(done, total)`` after every frame (``total``: frames of all slices).
     """
     from eventad.quantize.graph_int8 import observed_network
+    from eventad.quantize.graph_shapes import ShapeRecorder
 
     base = OnnxBackend(bundle)
     rec = Recording()
     net = None
     if observe_graph:
         net, rec.observers = observed_network(base.gnn, seed=seed)
-    backend = RecordingBackend(base, rec, net, keep_windows)
+    shapes = ShapeRecorder(bundle.manifest["graph"]) if graph_shapes else None
+    backend = RecordingBackend(base, rec, net, keep_windows, shapes)
     cfg = bundle.config
     total = sum(sl.count for sl in clip_slices)
     done = 0

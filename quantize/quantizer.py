@@ -5,7 +5,8 @@
 2. Calibrate: run the fp32 runtime loop over ``calib_frames`` frames of the calibration clips,
    keeping the CNN frames, the head steps and the graph layers' input ranges
    (`eventad.quantize.calibration`). Record probe inputs the same way on the held-out split.
-3. Quantize every layer (cnn.onnx, head.onnx in QDQ; graph.npz int8) into a candidate bundle.
+3. Quantize every layer (cnn.onnx, head.onnx in QDQ; graph.npz int8, graph.onnx in QDQ) into a
+   candidate bundle.
 4. Compare per output on the probe inputs and end to end on the held-out split
    (`eventad.runtime.eval.evaluate.evaluate_bundle`, fp32 and int8 alike).
 5. If the AUC drop exceeds ``max_auc_drop``: rank the layers by sensitivity and return them to
@@ -27,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from eventad.export.graph_onnx import GRAPH_QDQ_OPS
 from eventad.quantize.accuracy import (
     AccuracyError,
     FallbackResult,
@@ -36,7 +38,7 @@ from eventad.quantize.accuracy import (
     rank_by_sensitivity,
 )
 from eventad.quantize.bootstrap import DropInterval, auc_drop_interval
-from eventad.quantize.builder import FILES, Int8Builder
+from eventad.quantize.builder import FILES, GRAPH_ONNX, Int8Builder
 from eventad.quantize.calibration import DataSource, open_data, read_clips, record, slices
 from eventad.quantize.eval_cache import cache_key, cached_evaluation
 from eventad.quantize.head_int8 import gate_report
@@ -275,6 +277,7 @@ def _quantize_bundle(
             observe_graph=True,
             keep_windows=opts.probe_frames,
             seed=opts.seed,
+            graph_shapes=True,
             progress=prog.callback("calibration", "frame"),
         )
         if not rec.head_feeds:
@@ -476,9 +479,12 @@ def _quantize_bundle(
             timings = builder.timings(cand, probe)
         cand_bundle = load_bundle(cand)
         trt = {}
-        for name in ("cnn.onnx", "head.onnx"):
-            if cand_bundle.precision[name] == "int8":
-                chk = check_onnx(cand_bundle.file(name))
+        for name in ("cnn.onnx", "head.onnx", GRAPH_ONNX):
+            if cand_bundle.precision.get(name) == "int8":
+                chk = check_onnx(
+                    cand_bundle.file(name),
+                    allowed_ops=GRAPH_QDQ_OPS if name == GRAPH_ONNX else None,
+                )
                 trt[name] = {**chk.as_dict(), "problems": chk.problems()}
         report = _report(
             fp32,
@@ -633,8 +639,10 @@ def _report(
         }
     sizes = {
         name: [fp32.file(name).stat().st_size, cand.file(name).stat().st_size]
-        for name in FILES.values()
+        for name in (*FILES.values(), GRAPH_ONNX)
+        if name in fp32.precision and name in cand.precision
     }
+    gx = cand.manifest.get("graph_onnx") or {}
     report = {
         "format": "eventad-quant-report",
         "format_version": 1,
@@ -681,7 +689,13 @@ def _report(
         },
         "trt": trt,
         "trt_ready": bool(trt) and all(v["ok"] for v in trt.values()),
-        "trtexec": trtexec_commands(fp32.manifest, all_profiles(), bundle=str(out)),
+        "trtexec": trtexec_commands(cand.manifest, all_profiles(), bundle=str(out)),
+        "graph_onnx": {
+            "precision": cand.precision.get(GRAPH_ONNX),
+            "int8_parts": len(gx.get("int8_parts", [])),
+            "shapes": gx.get("shapes"),
+            "shape_stats": gx.get("shape_stats"),
+        },
         "head_gates": gate_report(cand.file("head.onnx"))
         if cand.precision["head.onnx"] == "int8"
         else None,

@@ -4,7 +4,8 @@ The JSON holds at least (docs/quantize.md): ``auc_fp32``, ``auc_int8``, ``auc_dr
 ``ap_drop``, ``mtta_delta_s``, ``cosine {cnn, head, graph}``, ``size_bytes {file: [fp32,
 int8]}``, ``speedup {cnn, head, gnn}`` (fp32 time / int8 time), ``float_layers``, plus
 ``layers`` (every quantizable layer with its precision and why), ``fallback``, ``trt``,
-``trtexec``, ``calibration``, ``evaluation``, ``cpu`` and ``warnings``. The Markdown is a
+``trtexec``, ``graph_onnx`` (precision, int8 parts, trtexec shapes, window-size statistics),
+``calibration``, ``evaluation``, ``cpu`` and ``warnings``. The Markdown is a
 readable rendering of the same numbers.
 """
 
@@ -202,6 +203,7 @@ def format_markdown(r: Mapping[str, Any]) -> str:
         lines.append(
             f"- `{name}`: {state} ({chk['quantize_nodes']} Q, {chk['dequantize_nodes']} DQ)"
         )
+    lines += _graph_onnx_md(r.get("graph_onnx"))
     lines += ["", "`trtexec` per chip profile:", "", "```"]
     for c in r["trtexec"]:
         lines.append(
@@ -211,6 +213,28 @@ def format_markdown(r: Mapping[str, Any]) -> str:
         lines.append(c["command"])
     lines += ["```", ""]
     return "\n".join(lines)
+
+
+def _graph_onnx_md(g: Mapping[str, Any] | None) -> list[str]:
+    """graph.onnx's precision and its input sizes on the calibration windows (trtexec shapes)."""
+    if not g:
+        return []
+    out = ["", f"graph.onnx: {g.get('precision')} ({g.get('int8_parts', 0)} int8 parts)."]
+    st = g.get("shape_stats") or {}
+    if not st.get("windows"):
+        return [*out, "No calibration window: no trtexec shapes."]
+    dims = (g.get("shapes") or {}).get("dims", {})
+    out += [
+        "",
+        f"Its dynamic input sizes on {st['windows']} calibration windows (trtexec's "
+        "`--minShapes` 1, `--optShapes` p50, `--maxShapes` max):",
+        "",
+        "| dim | p50 | p99 | max |",
+        "|---|---|---|---|",
+    ]
+    for d in dims.get("max", st["max"]):
+        out.append(f"| {d} | {st['p50'][d]} | {st['p99'][d]} | {st['max'][d]} |")
+    return out
 
 
 def _ci_md(ci: Mapping[str, Any] | None) -> str:

@@ -6,10 +6,17 @@ zero zero-points in ``DequantizeLinear``; its Q/DQ nodes are signed int8 (a uint
 onnxruntime's asymmetric activations, is not accepted either). `check_onnx` lists every
 violation; a file is ready when there is none.
 
+For graph.onnx (``allowed_ops``: its whitelist, export/graph_onnx.py `GRAPH_QDQ_OPS`) it also
+lists ops outside the whitelist and weight DequantizeLinear nodes whose per-channel axis is not
+the output column of the MatMul they feed (axis 1 of a [K, N] weight, one scale per column).
+
 `trtexec_commands` writes one build line per profile and ONNX file: ``--int8`` (plus ``--fp16``
 for head.onnx, whose gate nonlinearities stay float), and for head.onnx the object axis N as
-``--minShapes/--optShapes/--maxShapes`` (1, min(8, max_objects), max_objects). Profiles whose
-hardware lists DLA cores get a second cnn.onnx line on DLA core 0 with GPU fallback.
+``--minShapes/--optShapes/--maxShapes`` (1, min(8, max_objects), max_objects). graph.onnx gets
+``--int8 --fp16`` (pooling, biases and the detection heads stay float) with the shapes of the
+manifest's ``graph_onnx.shapes`` (measured on the calibration windows by `eventad quantize`,
+quantize/graph_shapes.py). Profiles whose hardware lists DLA cores get a second cnn.onnx line
+on DLA core 0 with GPU fallback.
 """
 
 from __future__ import annotations
@@ -37,10 +44,20 @@ class TrtCheck:
     unsigned_zero_points: tuple[str, ...] = ()  # Q/DQ nodes with uint8 zero points
     quantize_nodes: int = 0
     dequantize_nodes: int = 0
+    unlisted_ops: dict[str, int] = field(default_factory=dict)  # outside ``allowed_ops``
+    bad_weight_axes: tuple[str, ...] = ()  # weight DQs not per output column of their MatMul
+    per_channel_weights: int = 0  # weight DQs with one scale per output column
+    per_tensor_weights: int = 0
 
     @property
     def ok(self) -> bool:
-        return not (self.forbidden_ops or self.nonzero_zero_points or self.unsigned_zero_points)
+        return not (
+            self.forbidden_ops
+            or self.nonzero_zero_points
+            or self.unsigned_zero_points
+            or self.unlisted_ops
+            or self.bad_weight_axes
+        )
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -51,6 +68,10 @@ class TrtCheck:
             "unsigned_zero_points": list(self.unsigned_zero_points),
             "quantize_nodes": self.quantize_nodes,
             "dequantize_nodes": self.dequantize_nodes,
+            "unlisted_ops": dict(self.unlisted_ops),
+            "bad_weight_axes": list(self.bad_weight_axes),
+            "per_channel_weights": self.per_channel_weights,
+            "per_tensor_weights": self.per_tensor_weights,
         }
 
     def problems(self) -> list[str]:
@@ -65,6 +86,14 @@ class TrtCheck:
                 f"{len(self.unsigned_zero_points)} Q/DQ nodes with uint8 zero points "
                 f"(TensorRT needs int8; first: {self.unsigned_zero_points[0]})"
             )
+        out += [
+            f"{n} x {op} (outside the file's op whitelist)" for op, n in self.unlisted_ops.items()
+        ]
+        if self.bad_weight_axes:
+            out.append(
+                f"{len(self.bad_weight_axes)} weight DequantizeLinear not per output column of "
+                f"its MatMul (first: {self.bad_weight_axes[0]})"
+            )
         return out
 
 
@@ -78,17 +107,48 @@ def _constants(graph: onnx.GraphProto) -> dict[str, np.ndarray]:
     return values
 
 
-def check_onnx(path: str | Path) -> TrtCheck:
-    """Check one ONNX file (see the module docstring)."""
+def _weight_axes(
+    graph: onnx.GraphProto, consts: dict[str, np.ndarray]
+) -> tuple[list[str], int, int]:
+    """(weight DQs feeding a MatMul whose scales are not one per output column, per-channel
+    count, per-tensor count); a weight DQ reads an initializer (its codes)."""
+    users: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            users.setdefault(name, []).append(node)
+    bad: list[str] = []
+    per_channel = per_tensor = 0
+    for node in graph.node:
+        if node.op_type != "DequantizeLinear" or node.input[0] not in consts:
+            continue
+        w, scale = consts[node.input[0]], consts.get(node.input[1])
+        if scale is None or scale.size == 1:
+            per_tensor += 1
+            continue
+        per_channel += 1
+        axis = next((a.i for a in node.attribute if a.name == "axis"), 1)
+        for user in users.get(node.output[0], []):
+            is_weight = user.op_type == "MatMul" and user.input[1] == node.output[0]
+            if is_weight and (axis % w.ndim != w.ndim - 1 or scale.size != w.shape[-1]):
+                bad.append(node.name or node.output[0])
+    return bad, per_channel, per_tensor
+
+
+def check_onnx(path: str | Path, allowed_ops: Iterable[str] | None = None) -> TrtCheck:
+    """Check one ONNX file (see the module docstring); ``allowed_ops``: its op whitelist."""
     proto = onnx.load(str(path))
     consts = _constants(proto.graph)
     forbidden: dict[str, int] = {}
+    unlisted: dict[str, int] = {}
+    allowed = None if allowed_ops is None else frozenset(allowed_ops)
     nonzero: list[str] = []
     unsigned: list[str] = []
     n_q = n_dq = 0
     for node in proto.graph.node:
         if node.op_type in FORBIDDEN_OPS:
             forbidden[node.op_type] = forbidden.get(node.op_type, 0) + 1
+        if allowed is not None and node.op_type not in allowed:
+            unlisted[node.op_type] = unlisted.get(node.op_type, 0) + 1
         if node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
             continue
         if node.op_type == "QuantizeLinear":
@@ -102,8 +162,18 @@ def check_onnx(path: str | Path) -> TrtCheck:
             unsigned.append(node.name or node.output[0])
         if node.op_type == "DequantizeLinear" and np.any(zp.astype(np.int64) != 0):
             nonzero.append(node.name or node.output[0])
+    bad, n_channel, n_tensor = _weight_axes(proto.graph, consts)
     return TrtCheck(
-        Path(path).name, dict(sorted(forbidden.items())), tuple(nonzero), tuple(unsigned), n_q, n_dq
+        Path(path).name,
+        dict(sorted(forbidden.items())),
+        tuple(nonzero),
+        tuple(unsigned),
+        n_q,
+        n_dq,
+        dict(sorted(unlisted.items())),
+        tuple(bad),
+        n_channel,
+        n_tensor,
     )
 
 
@@ -141,8 +211,12 @@ def _has_int8(profile: Any) -> bool:
 def trtexec_commands(
     manifest: Mapping[str, Any], profiles: Iterable[Any], bundle: str = "BUNDLE"
 ) -> list[dict[str, Any]]:
-    """One entry per (profile, file): ``profile``, ``file``, ``device``, ``command``, ``note``."""
+    """One entry per (profile, file): ``profile``, ``file``, ``device``, ``command``, ``note``
+    (graph.onnx when the manifest's ``graph_onnx`` section has measured ``shapes``)."""
     shapes = head_shapes(manifest)
+    graph = manifest.get("graph_onnx")
+    if graph is not None and not graph.get("shapes"):
+        graph = None  # no measured window sizes (an fp32 export): no line
     out: list[dict[str, Any]] = []
     for p in profiles:
         note = (
@@ -182,7 +256,31 @@ def trtexec_commands(
         out.append(
             {"profile": p.name, "file": "head.onnx", "device": "gpu", "command": head, "note": note}
         )
+        if graph is not None:
+            out.append(
+                {
+                    "profile": p.name,
+                    "file": "graph.onnx",
+                    "device": "gpu",
+                    "command": graph_trtexec(graph, bundle, p.name),
+                    "note": note,
+                }
+            )
     return out
+
+
+def graph_trtexec(graph_onnx: Mapping[str, Any], bundle: str, profile: str) -> str:
+    """The trtexec line of graph.onnx from the manifest's ``graph_onnx`` section (its
+    ``shapes``: min/opt/max from the calibration windows; ``precision`` int8 or fp32)."""
+    shapes = graph_onnx["shapes"]
+    int8 = graph_onnx.get("precision") == "int8"
+    flags = "--int8 --fp16" if int8 else "--fp16"
+    tag = "int8" if int8 else "fp16"
+    return (
+        f"trtexec --onnx={bundle}/graph.onnx {flags} "
+        f"--minShapes={shapes['min']} --optShapes={shapes['opt']} --maxShapes={shapes['max']} "
+        f"--saveEngine={bundle}/graph.{profile}.{tag}.engine"
+    )
 
 
 def all_profiles() -> list[Any]:
