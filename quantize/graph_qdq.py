@@ -103,25 +103,16 @@ class QdqGraphBuilder(GraphOnnxBuilder):
         scale = np.asarray(self.q_arrays[f"{part}.{_INT8_NAMES[leaf][1]}"], np.float32).ravel()
         wq, s_col = _weight_codes(weight, scale, key)
         g = self.g
-        if scale.size == 1:  # per tensor
-            w = g.op(
-                "DequantizeLinear",
-                [
-                    g.const(f"{key}.w_q", wq),
-                    g.const(f"{key}.w_scale", s_col[0]),
-                    g.const(f"{key}.w_zero", np.int8(0)),
-                ],
-            )
-        else:
-            w = g.op(
-                "DequantizeLinear",
-                [
-                    g.const(f"{key}.w_q", wq),
-                    g.const(f"{key}.w_scale", s_col),
-                    g.const(f"{key}.w_zero", np.zeros(s_col.size, np.int8)),
-                ],
-                axis=1,
-            )
+        per_tensor = scale.size == 1
+        w = g.op(
+            "DequantizeLinear",
+            [
+                g.const(f"{key}.w_q", wq),
+                g.const(f"{key}.w_scale", s_col[0] if per_tensor else s_col),
+                g.const(f"{key}.w_zero", np.zeros((() if per_tensor else s_col.size), np.int8)),
+            ],
+            **({} if per_tensor else {"axis": 1}),  # per output column
+        )
         out = g.op("MatMul", [self.quantized(x, act), w], "mm")
         self.int8_matmuls[key] = out
         return out

@@ -100,8 +100,9 @@ def profile_shapes(model: onnx.ModelProto, stats: Mapping[str, Any]) -> dict[str
     if not stats.get("windows"):
         return None
     shapes = input_shapes(model)
-    names = sorted({d for s in shapes.values() for d in s if isinstance(d, str)})
-    missing = [d for d in names if d not in stats["max"]]
+    declared = {d for s in shapes.values() for d in s if isinstance(d, str)}
+    missing = sorted(declared - set(stats["max"]))
+    names = [d for d in stats["max"] if d in declared]  # per level: N, S, R, P
     if missing:
         raise ValueError(f"no measured size for graph.onnx dims {missing}")
     dims = {

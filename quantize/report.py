@@ -223,7 +223,6 @@ def _graph_onnx_md(g: Mapping[str, Any] | None) -> list[str]:
     st = g.get("shape_stats") or {}
     if not st.get("windows"):
         return [*out, "No calibration window: no trtexec shapes."]
-    dims = (g.get("shapes") or {}).get("dims", {})
     out += [
         "",
         f"Its dynamic input sizes on {st['windows']} calibration windows (trtexec's "
@@ -232,7 +231,7 @@ def _graph_onnx_md(g: Mapping[str, Any] | None) -> list[str]:
         "| dim | p50 | p99 | max |",
         "|---|---|---|---|",
     ]
-    for d in dims.get("max", st["max"]):
+    for d in st["max"]:  # per level: N, S, R, P
         out.append(f"| {d} | {st['p50'][d]} | {st['p99'][d]} | {st['max'][d]} |")
     return out
 

@@ -206,7 +206,7 @@ def test_cli_writes_accurate_trt_ready_bundle(int8_run, tiny_bundle, small_datas
     assert min(report["cosine"].values()) > 0.99
     assert set(report["speedup"]) == {"cnn", "head", "gnn"}
     for name, (a, b) in report["size_bytes"].items():
-        if name != "graph.npz":  # the graph detection heads stay float: checked per array
+        if not name.startswith("graph."):  # the graph detection heads stay float: per array
             assert b < a / 2.5, name  # int8 weights: about 4x smaller
     g32, g8 = np.load(tiny_bundle / "graph.npz"), np.load(out / "graph.npz")
     pairs = [(k, k.removesuffix("_q")) for k in g8.files if k.endswith("_q")]
@@ -229,7 +229,12 @@ def test_cli_writes_accurate_trt_ready_bundle(int8_run, tiny_bundle, small_datas
 def test_int8_bundle_runs_in_the_runtime(int8_run, tiny_bundle, small_dataset):
     _, _, out = int8_run
     b8, b32 = load_bundle(out), load_bundle(tiny_bundle)
-    assert b8.precision == {"cnn.onnx": "int8", "head.onnx": "int8", "graph.npz": "int8"}
+    assert b8.precision == {
+        "cnn.onnx": "int8",
+        "head.onnx": "int8",
+        "graph.npz": "int8",
+        "graph.onnx": "int8",
+    }
     assert b8.manifest["quantization"]["symmetric"] is True
     for name in ("cnn.onnx", "head.onnx"):
         chk = trt_check.check_onnx(b8.file(name))
@@ -244,6 +249,50 @@ def test_int8_bundle_runs_in_the_runtime(int8_run, tiny_bundle, small_dataset):
     assert s8.shape == s32.shape and s8.size > 0
     assert np.max(np.abs(s8 - s32)) < 0.05
     assert not np.array_equal(s8, s32)
+
+
+def test_int8_bundle_has_a_qdq_graph_onnx(int8_run, small_dataset):
+    """graph.onnx of the int8 bundle: int8 in the manifest, TensorRT-ready with the graph op
+    whitelist, trtexec lines with the calibration windows' shapes, in the report; it runs
+    (create_session) and agrees with the bundle's int8 graph kernels (tests/test_graph_qdq.py's
+    bound) on a held-out window."""
+    from eventad.export.graph_onnx import GRAPH_QDQ_OPS
+    from eventad.runtime.io.clip_folders import read_clip
+    from tests.test_graph_qdq import qdq_bound
+    from tests.tolerance import max_abs_error
+
+    _, _, out = int8_run
+    b8 = load_bundle(out)
+    report = json.loads((out / "quant_report.json").read_text())
+    assert b8.precision["graph.onnx"] == "int8"
+    sec = b8.manifest["graph_onnx"]
+    assert sec["precision"] == "int8" and len(sec["int8_parts"]) == 15
+    assert set(sec["ops"]) <= GRAPH_QDQ_OPS and "QuantizeLinear" in sec["ops"]
+    stats = sec["shape_stats"]
+    assert 1 <= stats["windows"] <= report["calibration"]["frames"]
+    for d, hi in stats["max"].items():
+        assert 1 <= stats["p50"][d] <= stats["p99"][d] <= hi, d
+        assert (
+            sec["shapes"]["dims"]["max"][d] == hi
+            and sec["shapes"]["dims"]["opt"][d] == (stats["p50"][d])
+        )
+    assert report["graph_onnx"]["shapes"] == sec["shapes"]
+    assert report["trt"]["graph.onnx"]["ok"], report["trt"]["graph.onnx"]["problems"]
+    assert report["trt"]["graph.onnx"]["per_channel_weights"] == 25
+    lines = [c["command"] for c in report["trtexec"] if c["file"] == "graph.onnx"]
+    assert lines and all(
+        f"--maxShapes={sec['shapes']['max']}" in c and "--int8" in c for c in lines
+    )
+    md = (out / "quant_report.md").read_text()
+    assert "graph.onnx: int8" in md and "| N0 |" in md
+    clip = calibration.ClipSlice(read_clip(small_dataset / "test" / "rush-out-2"), 5, 1)
+    rec = calibration.record(load_bundle(b8.path), [clip], keep_windows=1)
+    events, maps = rec.windows[0]
+    net8, onnx_net = b8.graph_network(), b8.graph_engine("onnx", providers="cpu")
+    ref, got = net8.run(events, maps), onnx_net.run(events, maps)
+    meta = b8.manifest["graph"]
+    for level, (r, g) in enumerate(zip(ref.stages, got.stages, strict=True)):
+        assert max_abs_error(g.feats, r.feats) <= qdq_bound(meta, level, r.feats), level
 
 
 def test_int8_bundle_in_the_async_runtime_is_a_clear_error(int8_run, small_dataset, capsys):
