@@ -3,8 +3,8 @@
 `Int8Builder` prepares once (quant_pre_process of cnn.onnx and head.onnx, calibration ranges
 cached per model, graph activation ranges from the observers, graph.onnx's input sizes on the
 calibration windows) and then writes a complete, checksummed bundle for any set of float
-layers (`build`: cnn.onnx, head.onnx, graph.npz and its QDQ graph.onnx), measures per-output agreement
-(`compare`), per-layer sensitivity (`sensitivity`) and fp32 vs int8 times (`timings`).
+layers (`build`: cnn.onnx, head.onnx, graph.npz and its QDQ graph.onnx), measures per-output
+agreement (`compare`), per-layer sensitivity (`sensitivity`) and fp32 vs int8 times (`timings`).
 """
 
 from __future__ import annotations

@@ -211,6 +211,8 @@ class RecordingBackend:
         self.base, self.rec, self.keep = base, recording, keep_windows
         self.gnn = graph_network if graph_network is not None else base.gnn
         self.shapes = shapes
+        if shapes is not None:
+            recording.graph_dims = shapes.windows  # filled as windows arrive
 
     def image(self, frame):
         self.rec.frames.append(frame.copy())
@@ -223,7 +225,6 @@ class RecordingBackend:
             return self.gnn.run(events, fusion_maps)
         graphs = self.gnn.structure(events)
         self.shapes.add(self.gnn, events, fusion_maps, graphs)
-        self.rec.graph_dims = self.shapes.windows
         return self.gnn.run(events, fusion_maps, graphs)
 
     def head(self, feats, boxes, h_event, h_box):
