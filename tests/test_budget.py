@@ -764,7 +764,7 @@ def test_cli_graph_engine(capsys, bundle):
     gpu = json.loads(capsys.readouterr().out)
     assert cpu["options"]["graph_engine"] == "cpu" and gpu["options"]["graph_engine"] == "gpu"
     assert cpu["chips"][0]["stages"]["graph"] == "cpu"
-    assert gpu["chips"][0]["stages"]["graph"] == "gpu"
+    assert gpu["chips"][0]["stages"]["graph"] == "cpu + gpu"  # structure cpu, features gpu
     assert main([*base, "--graph-engine", "dla"]) == 2
     assert main([*base[:-1], "--wide"]) == 0  # the engines per stage: a column of --wide
     assert "graph / cnn+head" in capsys.readouterr().out

@@ -18,13 +18,14 @@ from eventad.commands.providers import add_providers_argument, apply_providers
 
 HELP = (
     "benchmarks: async (event-by-event runtime), budget (predicted vs measured events/s), "
-    "quantize (fp32 vs int8 per component), eval (serial vs Ray workers)"
+    "quantize (fp32 vs int8 per component), eval (serial vs Ray workers), graph-cost (graph.onnx "
+    "vs numba CSR MACs and bytes per event)"
 )
-KINDS = ("async", "budget", "quantize", "eval")
+KINDS = ("async", "budget", "quantize", "eval", "graph-cost")
 
 
 def _module(kind: str):
-    return importlib.import_module(f"eventad.commands.bench_{kind}")
+    return importlib.import_module(f"eventad.commands.bench_{kind.replace('-', '_')}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -104,12 +104,21 @@ def run(args: argparse.Namespace) -> dict:
         ],
         args.quiet,
     )
+    say(
+        "      AGX Orin, batch runtime: graph stage on the CPU, or split with graph.onnx on the GPU"
+    )
+    agx = "jetson-agx-orin-64gb,jetson-agx-orin-32gb"
+    base = ["profile", str(out / "bundle"), "--chip", agx, "--events", str(out / "clip")]
+    steps["profile_engines"] = {
+        "cpu": invoke([*base, "--measure-graph"], args.quiet),
+        "gpu": invoke([*base, "--graph-engine", "gpu"], args.quiet),
+    }
     say(f"[5/5] writing the report -> {out / 'report.html'}")
-    steps["report"] = _report(out, steps["profile"])
+    steps["report"] = _report(out, steps["profile"], steps["profile_engines"])
     return {"out": str(out), "wall_s": round(time.perf_counter() - t0, 2), **steps}
 
 
-def _report(out: Path, profile: dict) -> dict:
+def _report(out: Path, profile: dict, engines: dict | None = None) -> dict:
     from eventad.runtime.core.errors import require_module
 
     require_module("matplotlib", "report")
@@ -124,6 +133,7 @@ def _report(out: Path, profile: dict) -> dict:
             latency=out / "latency.json",
             bundle=out / "bundle",
             profile=profile,
+            engine_profiles=engines,
             threshold=EvalOptions().mtta_threshold,
         )
     )
@@ -154,10 +164,26 @@ def format_human(r: dict) -> str:
         "== capacity",
         profile_cmd.format_human(r["profile"]),
         "",
+        *_engine_lines(r.get("profile_engines") or {}),
         f"demo finished in {r['wall_s']:.1f} s; outputs in {r['out']}/",
         f"open {r['report']['report_html']}",
     ]
     return "\n".join(lines)
+
+
+def _engine_lines(engines: dict) -> list[str]:
+    """AGX Orin rows with the graph on the CPU and split onto the GPU (batch runtime)."""
+    if not engines:
+        return []
+    lines = ["== AGX Orin: graph engine cpu vs gpu (batch runtime)"]
+    for key, rep in engines.items():
+        for c in rep.get("chips", []):
+            rate = (c.get("max_events_per_s") or {}).get("events_per_s")
+            mode = c.get("power_mode") or "-"
+            lines.append(
+                f"  {key}  {c['name']} {mode}: {rate or 0:.3g} ev/s max; {c.get('verdict_line')}"
+            )
+    return [*lines, ""]
 
 
 def _score_table(r: dict) -> str:

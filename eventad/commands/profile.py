@@ -90,9 +90,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--graph-engine",
         choices=("cpu", "gpu"),
         default="cpu",
-        help="engine of the graph stage: cpu (default: our runtime runs it on the CPU cores; the "
-        "profile's cpu figure and cpu_gather_efficiency) or gpu (on the --engine figure, the view "
-        "for a future GPU graph kernel)",
+        help="engine of the graph stage: cpu (default: our numba runtime on the CPU cores; the "
+        "profile's cpu figure and cpu_gather_efficiency) or gpu (graph.onnx under TensorRT: the "
+        "structure on the CPU cores, the features on the GPU as a roofline; batch mode; "
+        "docs/jetson.md)",
     )
     parser.add_argument(
         "--cpu-parallel-fraction",
@@ -238,7 +239,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ):
         if on and args.events is None:
             raise InputError(flag, "only valid together with --events")
-    mode = args.mode or ("batch" if args.measure_graph else "async")
+    mode = args.mode or ("batch" if args.measure_graph or args.graph_engine == "gpu" else "async")
     if args.measure_async and mode != "async":
         raise InputError(
             "--measure-async",
@@ -296,16 +297,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         graph = measure_event_graph(events, manifest, source=str(args.events))
     if args.measure_async:
         async_work = _measure_async(args, events, frame_times, options)
-    report = budget_report(
-        manifest,
-        load,
-        profiles,
-        options,
-        graph=graph,
-        source=str(mpath),
-        stream=stats,
-        async_work=async_work,
-    )
+    if args.graph_engine == "gpu":
+        from eventad.runtime.capacity.graph_gpu_cost import feature_cost
+        from eventad.runtime.capacity.graph_split import split_budget_report
+
+        cost = feature_cost(
+            manifest, options, events=events, bundle=bundle, source=str(args.events)
+        )
+        report = split_budget_report(
+            manifest, load, profiles, options, cost, source=str(mpath), stream=stats
+        )
+    else:
+        report = budget_report(
+            manifest,
+            load,
+            profiles,
+            options,
+            graph=graph,
+            source=str(mpath),
+            stream=stats,
+            async_work=async_work,
+        )
     report["bundle"] = str(args.bundle)
     report["work"]["objects_source"] = objects_source
     report["work"]["fps_source"] = fps_source
@@ -532,6 +544,8 @@ def format_human(result: dict[str, Any]) -> str:
         + f"verdict on the {lvl} load",
         "",
     ]
+    if "graph_cost" in result:
+        lines[1:2] = _graph_cost_lines(result["graph_cost"])
     lines += _wide_table(result, lvl) if result.get("wide") else _verdict_table(result, lvl)
     ref = result["paper_reference"]
     lines += [
@@ -544,6 +558,21 @@ def format_human(result: dict[str, Any]) -> str:
     if not result.get("wide"):
         lines.append("every column: --wide; the capacity figure: --chart FILE.png")
     return "\n".join(lines)
+
+
+def _graph_cost_lines(cost: dict[str, Any]) -> list[str]:
+    """The split's work: graph.onnx vs the numba CSR path per event, and the structure."""
+    g, n, st = cost["graph_onnx"], cost["numba_csr"], cost["structure"]
+    return [
+        f"work: graph features (graph.onnx) {g['macs_per_event']:.4g} MACs, "
+        f"{g['bytes_per_event']:.4g} B per event vs numba CSR {n['macs_per_event']:.4g} MACs, "
+        f"{n['bytes_per_event']:.4g} B ({cost['ratio']['macs']:.3g}x, {cost['ratio']['bytes']:.3g}x); "
+        f"{cost['passes_per_event']:g} passes per event",
+        f"structure on the cpu: {cost['structure_macs_equivalent_per_event']:.4g} CSR-equivalent "
+        f"MACs per event (ratio {st['structure_ratio']:.3g}, "
+        f"{'measured' if st['structure_ratio_measured'] else 'assumed'}); statistics "
+        f"{st['source']}",
+    ]
 
 
 def _verdict_table(result: dict[str, Any], lvl: str) -> list[str]:

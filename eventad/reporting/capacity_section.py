@@ -20,6 +20,11 @@ from eventad.reporting.capacity_plot import plot_capacity, rate_text
 from eventad.reporting.document import Block, Heading, Image, Para, Table
 
 FIGURE = "capacity.png"
+AGX_ORIN = "jetson-agx-orin"  # the rows the graph-engine comparison shows (name prefix)
+ENGINE_LABELS = {
+    "cpu": "cpu: numba graph stage on the CPU cores",
+    "gpu": "gpu: structure on the CPU, features on the GPU (graph.onnx)",
+}
 
 
 def _table(rows: list[ChipCapacity], level: str, limit: float, caption: str) -> Table:
@@ -30,11 +35,40 @@ def _table(rows: list[ChipCapacity], level: str, limit: float, caption: str) -> 
     )
 
 
+def engine_table(engines: dict[str, dict[str, Any]], prefix: str = AGX_ORIN) -> Table | None:
+    """Both graph-engine choices for the rows whose chip name starts with ``prefix``:
+    ``engines`` maps "cpu" / "gpu" to an `eventad profile --json` dict (same stream and mode);
+    None when neither has such a row."""
+    rows = []
+    for key, report in engines.items():
+        level, limit = verdict_level(report), utilisation_limit(report)
+        for c in capacity_rows(report, f"profile --graph-engine {key}"):
+            if c.key.startswith(prefix):
+                line = verdict_line(c, level, limit)
+                rows.append(
+                    (c.key, ENGINE_LABELS.get(key, key), rate_text(c.max_events_per_s), line)
+                )
+    if not rows:
+        return None
+    rows.sort(key=lambda r: (r[0], r[1]))
+    return Table(
+        ("chip", "graph engine", "max events/s", "does it fit, and what binds"),
+        tuple(rows),
+        "AGX Orin with the graph stage on either engine (batch runtime, structure measured on "
+        "the clip's windows; GPU efficiencies are assumptions: docs/jetson.md)",
+    )
+
+
 def capacity_blocks(
-    profile: dict[str, Any], origin: str, out: Path, source: str = "profile"
+    profile: dict[str, Any],
+    origin: str,
+    out: Path,
+    source: str = "profile",
+    engines: dict[str, dict[str, Any]] | None = None,
 ) -> tuple[list[Block], list[str]]:
     """(blocks, images written) of the section for ``profile`` (`eventad profile --json`'s
-    dict); ``origin`` says where it came from (a file, a command line)."""
+    dict); ``origin`` says where it came from (a file, a command line). ``engines``: the
+    `engine_table` inputs (both graph-engine choices), appended when given."""
     rows = capacity_rows(profile, source)
     level, limit = verdict_level(profile), utilisation_limit(profile)
     blocks: list[Block] = [
@@ -73,4 +107,7 @@ def capacity_blocks(
                 "one 'total' engine at the paper's table figure",
             )
         )
+    table = engine_table(engines) if engines else None
+    if table is not None:
+        blocks.append(table)
     return blocks, [FIGURE]

@@ -48,6 +48,7 @@ class DemoInputs:
     bundle: Path  # bundle folder (eventad export)
     profile: dict[str, Any]  # eventad profile --json
     profile_origin: str = "the demo's `eventad profile` step"
+    engine_profiles: dict[str, dict[str, Any]] | None = None  # "cpu"/"gpu": profile --json
     threshold: float = 0.5  # the alert threshold (EvalOptions.mtta_threshold)
 
 
@@ -239,7 +240,9 @@ def write_demo_report(inp: DemoInputs) -> dict[str, Any]:
         ),
     ]
     images = _scores_section(inp, blocks)
-    cap, more = capacity_blocks(inp.profile, inp.profile_origin, inp.out)
+    cap, more = capacity_blocks(
+        inp.profile, inp.profile_origin, inp.out, engines=inp.engine_profiles
+    )
     blocks += cap
     images += more
     images += _latency_section(inp, blocks)

@@ -1,0 +1,530 @@
+"""Cost of the event branch's feature path as graph.onnx computes it, against the numba CSR path.
+
+Structure statistics per level l, per event (window totals / window events; docs/jetson.md):
+N_l nodes, E_l edges (mean in-degree d_l = E_l / N_l), N_l S_l slot cells (S_l: the window's
+largest in-degree, runtime/graph/fixed_degree.neighbour_slots), and for the pooling after l
+R_l chunk rows (of CHUNK members) and N_{l+1} P_l group cells (fixed_degree.pool_tables).
+
+Per spline conv (c = C_in, o = C_out, b bytes per element, KK = K^2, R = (2r+1)^2 LUT rows,
+S = N_l S_l slot cells), per the formulation the manifest's ``graph_onnx.formulations`` names:
+
+    root (every conv, both paths)  N c o MACs
+    graph.onnx "precompute"  N c R o + S o (masked slot sum)  written Z N R o b, gathered S o b
+    graph.onnx "gather"      S c o + S o                      gathered S c o b (LUT entries)
+                                                                       + S c b (source rows)
+    graph.onnx "kernel"      N c KK o + S 4 o (basis terms)   written Z N KK o b,
+                                                              gathered S 4 o b
+    numba CSR (runtime/capacity/budget's per-node count at d = E / N):
+        lut  E c o;  kernel  N c KK o + E 4 o;  its bytes as the budget counts them
+    every conv writes its output N o b; the skip linear is N C_in C_out MACs on both paths
+
+Pooling (0 MACs): graph.onnx gathers R_l CHUNK c b then N_{l+1} P_l c b and writes
+(R_l + N_{l+1}) c b; the CSR path reads N_l c b and writes N_{l+1} c b. Structure inputs of
+graph.onnx (host to device, int32 indices, float32 masks): per level S (src 4 + valid 4,
++ offset 4 with a LUT conv, + basis 4 x 8 with a kernel conv) + (R_l CHUNK + N_{l+1} P_l) 8 B.
+Padding overhead of level l: S_l N_l / E_l slot cells per edge.
+
+``measure_structure`` counts these on a stream's windows (runtime/graph/network.build_structure,
+the batch runtime's windows) and, given the bundle, times on one thread the CPU's part of
+``--graph-engine onnx`` (structure + image samples + graph.onnx feeds) against the numba
+features on the same structure: ``structure_ratio`` = CPU-part seconds / CSR-feature seconds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from eventad.runtime.capacity.budget import (
+    ELEMENT_BYTES,
+    LayerSpec,
+    ModelSpec,
+    _conv_cost,
+    model_spec_from_manifest,
+)
+from eventad.runtime.core.errors import InputError
+from eventad.runtime.graph.fixed_degree import BASIS_TERMS, CHUNK
+from eventad.runtime.graph.onnx_inputs import DET_LEVELS, N_LEVELS
+
+INDEX_BYTES = 4  # int32 indices, float32 masks and basis weights
+#: the CPU's part of --graph-engine onnx over the numba features' time on the same windows, one
+#: thread, for a budget without a measured stream: the larger of tiny's 0.82 and paper's 0.42
+#: (`eventad bench graph-cost`, 2-core development host, 2026-12-22; an assumption elsewhere)
+DEFAULT_STRUCTURE_RATIO = 0.8
+DEFAULT_STRUCTURE_SOURCE = (
+    "assumed: the development host's measured ratio (eventad bench graph-cost, tiny 0.82, "
+    "paper 0.42; docs/jetson.md)"
+)
+
+
+@dataclass(frozen=True)
+class LevelStats:
+    """Structure of one level per event: nodes, edges, slot cells, pooling-table rows/cells."""
+
+    nodes: float
+    edges: float
+    slot_cells: float  # N_l S_l
+    chunk_rows: float  # R_l (0 on the last level)
+    group_cells: float  # N_{l+1} P_l (0 on the last level)
+    max_slots: int  # the largest S_l of any window
+    mean_slots: float  # slot cells / nodes
+
+    @property
+    def mean_degree(self) -> float:
+        return self.edges / self.nodes if self.nodes else 0.0
+
+    @property
+    def padding(self) -> float:
+        """Slot cells per edge (>= 1; 1 = no padding)."""
+        return self.slot_cells / self.edges if self.edges else 0.0
+
+
+@dataclass(frozen=True)
+class StructureStats:
+    """Per-event structure of a stream's windows (or assumed), and the host timing ratio."""
+
+    events: int
+    windows: int
+    window_us: int | None
+    passes_per_event: float  # fps x window_us / 1e6: windows each event lies in (batch)
+    levels: tuple[LevelStats, ...]
+    measured: bool
+    source: str
+    structure_ratio: float  # CPU part of --graph-engine onnx / numba features, seconds
+    structure_ratio_measured: bool
+    structure_ratio_source: str
+    timing: dict[str, float] | None = None  # host seconds over the windows, one thread
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for lv, st in zip(d["levels"], self.levels, strict=True):
+            lv["mean_degree"], lv["padding"] = st.mean_degree, st.padding
+        return d
+
+
+def _convs(graph: dict) -> list[tuple[int, str, dict]]:
+    """(level, name, meta with c_in/c_out) of every spline conv of the feature path."""
+    out = []
+    detection = graph.get("detection") or []
+    for lv, layer in enumerate(graph["layers"]):
+        c_in, c_out = int(layer["c_in"]), int(layer["c_out"])
+        for i, part in enumerate(layer.get("convs", ("conv_a", "conv_b"))):
+            meta = dict(layer, c_in=c_in if i == 0 else c_out, c_out=c_out)
+            out.append((lv, f"{layer['name']}.{part}", meta))
+        if lv in DET_LEVELS and DET_LEVELS.index(lv) < len(detection):
+            s = DET_LEVELS.index(lv)
+            for part, c in detection[s]["convs"].items():
+                out.append((lv, f"det{s}.{part}", c))
+    return out
+
+
+def _formulation(manifest: dict, name: str, meta: dict, max_neighbors: int) -> tuple[str, bool]:
+    """(formulation, from the manifest?) of conv ``name``: ``graph_onnx.formulations``, else
+    the export rule (precompute when (2r+1)^2 <= max_neighbors C_in) for an older bundle."""
+    forms = (manifest.get("graph_onnx") or {}).get("formulations") or {}
+    if name in forms:
+        return str(forms[name]), True
+    if meta["mode"] != "lut":
+        return "kernel", False
+    r = int(meta["lut_radius"])
+    return (
+        "precompute" if (2 * r + 1) ** 2 <= max_neighbors * int(meta["c_in"]) else "gather"
+    ), False
+
+
+@dataclass(frozen=True)
+class StepCost:
+    """One conv, skip or pooling step per event: graph.onnx vs the numba CSR path."""
+
+    name: str
+    level: int
+    formulation: str  # "precompute" | "gather" | "kernel" | "skip" | "pool-max" | "pool-mean"
+    macs: float
+    gathered_bytes: float
+    written_bytes: float
+    csr_macs: float
+    csr_bytes: float
+
+    @property
+    def bytes(self) -> float:
+        return self.gathered_bytes + self.written_bytes
+
+
+def _conv_step(
+    name: str, lv: int, form: str, meta: dict, st: LevelStats, model: ModelSpec, b: int
+) -> StepCost:
+    c, o = int(meta["c_in"]), int(meta["c_out"])
+    n, s = st.nodes, st.slot_cells
+    kk = model.kernel_size**2
+    macs, written, gathered = n * c * o, n * o * b, 0.0
+    if form == "precompute":
+        r = (2 * int(meta["lut_radius"]) + 1) ** 2
+        macs += n * c * r * o + s * o
+        written += n * r * o * b
+        gathered += s * o * b
+    elif form == "gather":
+        macs += s * c * o + s * o
+        gathered += s * c * o * b + s * c * b
+    elif form == "kernel":
+        macs += n * c * kk * o + s * BASIS_TERMS * o
+        written += n * kk * o * b
+        gathered += s * BASIS_TERMS * o * b
+    else:
+        raise InputError("manifest.json", "", field=f"graph_onnx.formulations.{name}", got=form)
+    spec = LayerSpec(name, c, o, ("conv_a",), False, meta["mode"], int(meta["lut_radius"]))
+    m1, a1, _, _ = _conv_cost(c, o, st.mean_degree, spec, model, b)
+    return StepCost(name, lv, form, macs, gathered, written, n * m1, n * a1)
+
+
+def _pool_step(lv: int, reduce: str, c: int, st: LevelStats, nxt: LevelStats, b: int) -> StepCost:
+    gathered = (st.chunk_rows * CHUNK + st.group_cells) * c * b
+    written = (st.chunk_rows + nxt.nodes) * c * b
+    csr = (st.nodes + nxt.nodes) * c * b
+    return StepCost(f"pool{lv}", lv, f"pool-{reduce}", 0.0, gathered, written, 0.0, csr)
+
+
+def _input_bytes(spec_lut: bool, spec_basis: bool, st: LevelStats) -> float:
+    per_slot = 2 * INDEX_BYTES + (INDEX_BYTES if spec_lut else 0)
+    per_slot += BASIS_TERMS * 2 * INDEX_BYTES if spec_basis else 0
+    return st.slot_cells * per_slot + (st.chunk_rows * CHUNK + st.group_cells) * 2 * INDEX_BYTES
+
+
+@dataclass(frozen=True)
+class GraphCost:
+    """Per event (x passes_per_event) of the whole feature path, both paths, and its steps."""
+
+    steps: tuple[StepCost, ...]
+    input_bytes: float  # graph.onnx's structure inputs
+    weight_bytes: float  # graph.onnx initializers (read once per window)
+    element_bytes: int
+    stats: StructureStats
+    formulations_from_manifest: bool
+
+    def _sum(self, key: str) -> float:
+        return self.stats.passes_per_event * sum(getattr(s, key) for s in self.steps)
+
+    @property
+    def macs_per_event(self) -> float:
+        return self._sum("macs")
+
+    @property
+    def bytes_per_event(self) -> float:
+        """Gathered + written + structure inputs (what the roofline's memory side moves)."""
+        return self._sum("bytes") + self.stats.passes_per_event * self.input_bytes
+
+    @property
+    def csr_macs_per_event(self) -> float:
+        return self._sum("csr_macs")
+
+    @property
+    def csr_bytes_per_event(self) -> float:
+        return self._sum("csr_bytes")
+
+    @property
+    def structure_macs_equivalent(self) -> float:
+        """The CPU's part per event in CSR-feature-equivalent MACs (structure_ratio x CSR)."""
+        return self.stats.structure_ratio * self.csr_macs_per_event
+
+    def to_dict(self) -> dict[str, Any]:
+        p = self.stats.passes_per_event
+        return {
+            "counting": "MACs (FLOPs = 2 x MACs) and bytes per input event, x passes_per_event",
+            "element_bytes": self.element_bytes,
+            "passes_per_event": p,
+            "graph_onnx": {
+                "macs_per_event": self.macs_per_event,
+                "bytes_per_event": self.bytes_per_event,
+                "gathered_bytes_per_event": self._sum("gathered_bytes"),
+                "written_bytes_per_event": self._sum("written_bytes"),
+                "input_bytes_per_event": p * self.input_bytes,
+                "weight_bytes": self.weight_bytes,
+            },
+            "numba_csr": {
+                "macs_per_event": self.csr_macs_per_event,
+                "bytes_per_event": self.csr_bytes_per_event,
+            },
+            "ratio": {
+                "macs": _ratio(self.macs_per_event, self.csr_macs_per_event),
+                "bytes": _ratio(self.bytes_per_event, self.csr_bytes_per_event),
+            },
+            "structure_macs_equivalent_per_event": self.structure_macs_equivalent,
+            "formulations_from_manifest": self.formulations_from_manifest,
+            "steps": [dict(asdict(s), bytes=s.bytes) for s in self.steps],
+            "structure": self.stats.to_dict(),
+        }
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b else None
+
+
+def graph_cost(
+    manifest: dict[str, Any], stats: StructureStats, precision: str = "fp32"
+) -> GraphCost:
+    """The feature path's cost per event on ``stats`` (module doc), elements of ``precision``."""
+    model = model_spec_from_manifest(manifest)
+    graph = manifest["graph"]
+    b = ELEMENT_BYTES[precision]
+    convs = _convs(graph)
+    modes = [{m["mode"] for lv, _, m in convs if lv == level} for level in range(N_LEVELS)]
+    if len(stats.levels) != N_LEVELS:
+        raise InputError(
+            stats.source, "", field="levels", expected=str(N_LEVELS), got=len(stats.levels)
+        )
+    steps: list[StepCost] = []
+    weights = 0.0
+    all_known = True
+    for lv, name, meta in convs:
+        form, known = _formulation(manifest, name, meta, model.max_neighbors)
+        all_known &= known
+        steps.append(_conv_step(name, lv, form, meta, stats.levels[lv], model, b))
+        c, o = int(meta["c_in"]), int(meta["c_out"])
+        n_w = (
+            (2 * int(meta["lut_radius"]) + 1) ** 2
+            if meta["mode"] == "lut"
+            else model.kernel_size**2
+        )
+        weights += (n_w + 1) * c * o * b
+    inputs = 0.0
+    for lv, layer in enumerate(graph["layers"]):
+        st = stats.levels[lv]
+        c_in, c_out = int(layer["c_in"]), int(layer["c_out"])
+        if layer.get("skip", True):
+            skip_macs = st.nodes * c_in * c_out
+            written, csr_bytes = st.nodes * c_out * b, st.nodes * (c_in + c_out) * b
+            name = f"{layer['name']}.skip"
+            steps.append(StepCost(name, lv, "skip", skip_macs, 0.0, written, skip_macs, csr_bytes))
+            weights += c_in * c_out * b
+        inputs += _input_bytes("lut" in modes[lv], bool(modes[lv] - {"lut"}), st)
+        pool = layer.get("pool")
+        if pool is not None and lv + 1 < N_LEVELS:
+            c = c_out + int(graph["layers"][lv + 1].get("image_channels", 0))
+            steps.append(_pool_step(lv, str(pool["reduce"]), c, st, stats.levels[lv + 1], b))
+    return GraphCost(tuple(steps), inputs, weights, b, stats, all_known)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def assumed_stats(
+    manifest: dict[str, Any],
+    degree: tuple[float, ...],
+    nodes_per_event: tuple[float, ...],
+    passes_per_event: float = 1.0,
+) -> StructureStats:
+    """Statistics without a stream: N_l = r_l, E_l = r_l d_l, S_l = max(max_neighbors, ceil d_l)
+    (the builder's bound on level 0; pooled levels assumed alike), R_l = N_{l+1} + N_l / CHUNK
+    (at most one partial row per pooled node), P_l = 1 run per pooled node on average."""
+    m = int(manifest["graph"]["max_neighbors"])
+    levels = []
+    for lv, (d, r) in enumerate(zip(degree, nodes_per_event, strict=True)):
+        s = max(m, int(np.ceil(d)))
+        nxt = nodes_per_event[lv + 1] if lv + 1 < len(nodes_per_event) else 0.0
+        rows = nxt + r / CHUNK if nxt else 0.0
+        levels.append(LevelStats(r, r * d, r * s, rows, rows, s, float(s)))
+    return StructureStats(
+        0,
+        0,
+        None,
+        passes_per_event,
+        tuple(levels),
+        False,
+        f"assumed: S_l = max(max_neighbors {m}, degree); nodes and degree as the budget's work",
+        DEFAULT_STRUCTURE_RATIO,
+        False,
+        DEFAULT_STRUCTURE_SOURCE,
+    )
+
+
+def _windows(t: np.ndarray, w: int, max_windows: int) -> np.ndarray:
+    """Up to ``max_windows`` evenly spaced complete window indices k of [t0 + k w, t0 + (k+1) w)."""
+    k_all = np.unique((t - t[0]) // w)
+    k_all = k_all[k_all < (t[-1] - t[0]) // w] if k_all.size > 1 else k_all
+    idx = np.unique(
+        np.linspace(0, k_all.size - 1, min(max_windows, k_all.size)).round().astype(int)
+    )
+    return k_all[idx]
+
+
+def _window_counts(graphs: list) -> list[list[float]]:
+    """[N, E, N S, R, N_next P, S] per level of one window's structure."""
+    from eventad.runtime.graph.fixed_degree import neighbour_slots, pool_tables
+
+    out = []
+    for g in graphs:
+        n = int(g.pos.shape[0])
+        s = neighbour_slots(n, g.src, g.dst).width
+        rows = cells = 0
+        if g.pool is not None:
+            t = pool_tables(g.pool)
+            rows, cells = t.chunks.shape[0], t.groups.size
+        out.append([n, int(g.src.shape[0]), n * s, rows, cells, s])
+    out += [[0, 0, 0, 0, 0, 0]] * (N_LEVELS - len(out))
+    return out
+
+
+def _stats(totals: np.ndarray, max_s: np.ndarray, n_events: int) -> tuple[LevelStats, ...]:
+    per = totals / max(n_events, 1)
+    return tuple(
+        LevelStats(
+            *map(float, per[lv]),
+            int(max_s[lv]),
+            float(per[lv, 2] / per[lv, 0]) if per[lv, 0] else 0.0,
+        )
+        for lv in range(N_LEVELS)
+    )
+
+
+def window_stats(graphs: list, n_events: int, source: str = "window") -> StructureStats:
+    """The statistics of one window's structure (`network.build_structure`), one pass."""
+    counts = np.array(_window_counts(graphs), np.float64)
+    return StructureStats(
+        int(n_events),
+        1,
+        None,
+        1.0,
+        _stats(counts[:, :5], counts[:, 5], n_events),
+        True,
+        source,
+        DEFAULT_STRUCTURE_RATIO,
+        False,
+        DEFAULT_STRUCTURE_SOURCE,
+    )
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
+
+
+def measure_structure(
+    events: np.ndarray,
+    manifest: dict[str, Any],
+    *,
+    fps: float = 20.0,
+    bundle=None,
+    max_windows: int = 16,
+    source: str = "events",
+) -> StructureStats:
+    """Count the structure statistics on up to ``max_windows`` complete windows of
+    ``manifest["graph"]["window_us"]`` (as budget.measure_event_graph picks them); with
+    ``bundle``, also time on one thread (after one untimed warm-up window) the CPU's part of
+    ``--graph-engine onnx`` (structure, image samples, feeds) and the numba features on the
+    same structure, whose ratio is ``structure_ratio``."""
+    from eventad.runtime.core.config import config_from_dict
+    from eventad.runtime.graph.event_graph import GraphParams
+    from eventad.runtime.graph.network import build_structure
+
+    t = events["t"]
+    if t.size == 0:
+        raise InputError(source, "no events: cannot measure the structure", field="t")
+    graph = manifest["graph"]
+    w = int(graph["window_us"])
+    grids = [
+        None if lay.get("pool") is None else tuple(lay["pool"]["grid"]) for lay in graph["layers"]
+    ]
+    params = GraphParams.from_config(config_from_dict(manifest["config"], f"{source}: config"))
+    timer = _Timer(bundle, graph) if bundle is not None else None
+    pick = _windows(t, w, max_windows)
+    totals, max_s, n_events = np.zeros((N_LEVELS, 5)), np.zeros(N_LEVELS, np.int64), 0
+    for i, k in enumerate(pick):
+        lo, hi = np.searchsorted(t, [t[0] + k * w, t[0] + (k + 1) * w], side="left")
+        win = events[lo:hi]
+        if timer is not None:
+            if i == 0:
+                timer.run(win, warm=True)
+            graphs = timer.run(win)
+        else:
+            graphs = build_structure(win, params, grids)
+        counts = np.array(_window_counts(graphs), np.float64)
+        totals += counts[:, :5]
+        max_s = np.maximum(max_s, counts[:, 5].astype(np.int64))
+        n_events += hi - lo
+    levels = _stats(totals, max_s, n_events)
+    what = f"{source}: {pick.size} windows of {w} us, {n_events} events"
+    if timer is None or timer.csr_s <= 0:
+        ratio, rm, rsrc, timing = DEFAULT_STRUCTURE_RATIO, False, DEFAULT_STRUCTURE_SOURCE, None
+    else:
+        cpu = timer.structure_s + timer.feeds_s
+        ratio, rm, timing = cpu / timer.csr_s, True, timer.to_dict()
+        rsrc = (
+            f"measured on this host, one thread, {what}: structure {timer.structure_s:.3g} s + "
+            f"samples and feeds {timer.feeds_s:.3g} s vs numba features {timer.csr_s:.3g} s"
+        )
+    return StructureStats(
+        int(n_events), int(pick.size), w, fps * w / 1e6, levels, True, what, ratio, rm, rsrc, timing
+    )
+
+
+class _Timer:
+    """One-thread timings of the structure, the graph.onnx host part and the numba features."""
+
+    def __init__(self, bundle, graph: dict) -> None:
+        from eventad.runtime.capacity.host_calibration import zero_frame_maps
+        from eventad.runtime.graph.onnx_inputs import level_specs
+
+        self.net = bundle.graph_network()
+        self.maps = zero_frame_maps(bundle)
+        self.specs = level_specs(graph)
+        self.kernel_size = int(graph["kernel_size"])
+        self.structure_s = self.feeds_s = self.samples_s = self.run_s = 0.0
+
+    @property
+    def csr_s(self) -> float:
+        """Numba features: GraphNetwork.run on the given structure less its image sampling."""
+        return self.run_s - self.samples_s
+
+    def run(self, win: np.ndarray, warm: bool = False) -> list:
+        from eventad.runtime.core.threads import use_threads
+        from eventad.runtime.graph.onnx_inputs import graph_feeds
+
+        net, p = self.net, self.net.params
+        with use_threads(1):
+            graphs, ts = _timed(net.structure, win)
+            samples, tsm = _timed(net.image_samples, win, self.maps, graphs)
+            _, tf = _timed(
+                graph_feeds, self.specs, graphs, samples, p.width, p.height, self.kernel_size
+            )
+            _, tr = _timed(net.run, win, self.maps, graphs)
+        if not warm:
+            self.structure_s += ts
+            self.feeds_s += tsm + tf
+            self.samples_s += tsm
+            self.run_s += tr
+        return graphs
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "structure_s": self.structure_s,
+            "samples_and_feeds_s": self.feeds_s,
+            "csr_features_s": self.csr_s,
+        }
+
+
+def feature_cost(
+    manifest: dict[str, Any],
+    options,
+    *,
+    events: np.ndarray | None = None,
+    bundle=None,
+    source: str = "events",
+) -> GraphCost:
+    """The cost the split budget reads (runtime/capacity/graph_split.py): measured on
+    ``events``' windows (timed with ``bundle``) when given, else `assumed_stats` from the
+    budget's analytic degree and node ratio (``options``: budget.BudgetOptions)."""
+    from eventad.runtime.capacity.budget import estimate_work
+
+    if events is not None:
+        stats = measure_structure(events, manifest, fps=options.fps, bundle=bundle, source=source)
+    else:
+        work = estimate_work(model_spec_from_manifest(manifest), options)
+        stats = assumed_stats(
+            manifest,
+            tuple(lw.degree for lw in work.layers),
+            tuple(lw.nodes_per_event for lw in work.layers),
+        )
+    return graph_cost(manifest, stats, options.precision)
