@@ -13,8 +13,9 @@ Per load level at rate R (events/s), with the formulation's cost per event (grap
 M_struct = structure_ratio x the numba CSR MACs per event (the CPU's part of
 ``--graph-engine onnx`` in CSR-feature-equivalent MACs, measured on the host or assumed), so the
 structure is budgeted at the rate the budget gives the fp32 graph stage on the chip's CPU
-(its fp32 cpu figure and cpu_gather_efficiency, whatever ``--precision``). Profiles
-without a gpu and a cpu figure (the paper's table rows, host profiles) keep the budget's row.
+(its fp32 cpu figure and cpu_gather_efficiency, whatever ``--precision``). A row (profile and
+power mode) without a gpu, a cpu or a bandwidth figure (the paper's table rows, host profiles,
+a mode that publishes no figure at the precision) keeps the budget's own row.
 """
 
 from __future__ import annotations
@@ -310,10 +311,8 @@ def split_budget_report(
         if options.power_modes:
             modes += [m.name for m in p.power_modes if m.compute]
         split = [split_row(p, m, work, load, options, cost, model) for m in modes]
-        if any(r is None for r in split):
-            rows += evaluate_chip(p, work, load, options, model)
-        else:
-            rows += split
+        base = evaluate_chip(p, work, load, options, model)  # same modes, same order
+        rows += [b if s is None else s for s, b in zip(split, base, strict=True)]
     report["chips"] = rows
     report["graph_cost"] = cost.to_dict()
     return report
