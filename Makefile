@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(VENV)/bin/eventad bench budget --out $(BENCH_OUT)/budget.json
 	$(VENV)/bin/eventad bench quantize --out $(BENCH_OUT)/quantize.json
 	$(VENV)/bin/eventad bench eval --out $(BENCH_OUT)/eval.json
+	$(VENV)/bin/eventad bench graph-cost --out $(BENCH_OUT)/graph-cost.json
 	$(PY) bench/bench_kernels.py --quick --out $(BENCH_OUT)/kernels.json
 	$(PY) bench/bench_pipeline.py --out $(BENCH_OUT)/pipeline.json
 	$(PY) bench/bench_readers.py --json $(BENCH_OUT)/readers.json

@@ -267,3 +267,22 @@ def test_demo_table_shows_both_graph_engines(tiny_bundle):
     assert [r[0] for r in table.rows] == [AGX, AGX]  # the AGX Orin rows only, both engines
     assert {r[1] for r in table.rows} == set(ENGINE_LABELS.values())
     assert engine_table(reports, prefix="no-such-chip") is None
+
+
+def test_bench_graph_cost_kind(capsys, tiny_bundle, tmp_path):
+    from eventad.benchmarks.fixtures import simulated_clip
+
+    clip = simulated_clip(tmp_path / "clip", n_frames=30)
+    out = tmp_path / "cost.json"
+    argv = ["bench", "graph-cost", "--configs", "tiny", "--bundle", f"tiny={tiny_bundle}"]
+    argv += ["--clip", f"tiny={clip}", "--no-timing", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r == json.loads(out.read_text())
+    tiny = r["configs"]["tiny"]
+    assert tiny["sensor"] == [320, 240]
+    g, n = tiny["graph_onnx"], tiny["numba_csr"]
+    assert tiny["ratio"]["macs"] == pytest.approx(g["macs_per_event"] / n["macs_per_event"])
+    assert sum(s["macs"] for s in tiny["steps"]) * tiny["passes_per_event"] == pytest.approx(
+        g["macs_per_event"]
+    )
