@@ -286,3 +286,11 @@ def test_bench_graph_cost_kind(capsys, tiny_bundle, tmp_path):
     assert sum(s["macs"] for s in tiny["steps"]) * tiny["passes_per_event"] == pytest.approx(
         g["macs_per_event"]
     )
+
+
+def test_per_window_is_the_window_total(window):
+    bundle, ev, graphs, _ = window
+    cost = graph_cost(bundle.manifest, window_stats(graphs, ev.shape[0]))
+    w = cost.per_window()
+    assert w["events"] == ev.shape[0]
+    assert w["graph_onnx_macs"] == pytest.approx(ev.shape[0] * cost.macs_per_event)

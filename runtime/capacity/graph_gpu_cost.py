@@ -228,6 +228,22 @@ class GraphCost:
         """The CPU's part per event in CSR-feature-equivalent MACs (structure_ratio x CSR)."""
         return self.stats.structure_ratio * self.csr_macs_per_event
 
+    def per_window(self) -> dict[str, float] | None:
+        """One update of the batch runtime (a window, one per frame): the mean window's events
+        and its MACs and bytes on both paths; None for assumed statistics (no windows)."""
+        st = self.stats
+        if not st.windows:
+            return None
+        ev = st.events / st.windows
+        one = ev / st.passes_per_event if st.passes_per_event else 0.0  # per-event -> per pass
+        return {
+            "events": ev,
+            "graph_onnx_macs": one * self.macs_per_event,
+            "graph_onnx_bytes": one * self.bytes_per_event,
+            "numba_csr_macs": one * self.csr_macs_per_event,
+            "numba_csr_bytes": one * self.csr_bytes_per_event,
+        }
+
     def to_dict(self) -> dict[str, Any]:
         p = self.stats.passes_per_event
         return {
@@ -250,6 +266,7 @@ class GraphCost:
                 "macs": _ratio(self.macs_per_event, self.csr_macs_per_event),
                 "bytes": _ratio(self.bytes_per_event, self.csr_bytes_per_event),
             },
+            "per_window": self.per_window(),
             "structure_macs_equivalent_per_event": self.structure_macs_equivalent,
             "formulations_from_manifest": self.formulations_from_manifest,
             "steps": [dict(asdict(s), bytes=s.bytes) for s in self.steps],
