@@ -931,6 +931,23 @@ def evaluate_chip(
     return [_row(profile, m, work, load, options, model) for m in modes]
 
 
+def figure_record(sel: Selection) -> dict[str, Any]:
+    """The JSON record of a budget row's chosen compute figure (a `Selection`): engine,
+    precision, sparsity, value and unit, and where the figure comes from."""
+    fig = sel.figure
+    return {
+        "engine": fig.engine,
+        "precision": fig.precision,
+        "sparsity": fig.sparsity,
+        "value": fig.value,
+        "unit": fig.figure.unit,
+        "basis": fig.figure.basis,
+        "derivation": fig.figure.derivation,
+        "assumption": fig.figure.assumption,
+        "source": fig.figure.source,
+    }
+
+
 def _row(
     profile: Profile,
     mode: str | None,
@@ -1071,17 +1088,7 @@ def _row(
         binds=binds,
         binding_engine=binding_engine,
         available_tops=avail,
-        available_figure={
-            "engine": fig.engine,
-            "precision": fig.precision,
-            "sparsity": fig.sparsity,
-            "value": fig.value,
-            "unit": fig.figure.unit,
-            "basis": fig.figure.basis,
-            "derivation": fig.figure.derivation,
-            "assumption": fig.figure.assumption,
-            "source": fig.figure.source,
-        },
+        available_figure=figure_record(sel),
         utilisation=util,
         bandwidth=bw,
         binding_utilisation=binding,

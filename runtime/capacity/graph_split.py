@@ -27,13 +27,13 @@ from eventad.runtime.capacity.budget import (
     FLOPS_PER_MAC,
     LOAD_LEVELS,
     BudgetOptions,
-    Selection,
     StreamLoad,
     _efficiency,
     _work_notes,
     budget_report,
     estimate_work,
     evaluate_chip,
+    figure_record,
     model_spec_from_manifest,
     select_compute,
     select_graph_engine,
@@ -49,21 +49,6 @@ GPU_EFFICIENCY_WHY = (
     "bandwidth_efficiency for the row gathers; chips.md: a GNN's gathers rarely exceed a small "
     "fraction of peak)"
 )
-
-
-def _figure(sel: Selection) -> dict[str, Any]:
-    fig = sel.figure
-    return {
-        "engine": fig.engine,
-        "precision": fig.precision,
-        "sparsity": fig.sparsity,
-        "value": fig.value,
-        "unit": fig.figure.unit,
-        "basis": fig.figure.basis,
-        "derivation": fig.figure.derivation,
-        "assumption": fig.figure.assumption,
-        "source": fig.figure.source,
-    }
 
 
 def _bandwidth_gbps(profile: Profile, mode: str | None) -> float | None:
@@ -256,7 +241,7 @@ def split_row(
         "binding_engine": who,
         "engine": de,
         "available_tops": dense.figure.value,
-        "available_figure": _figure(dense),
+        "available_figure": figure_record(dense),
         "utilisation": util,
         "bandwidth": bw,
         "binding_utilisation": binding,
