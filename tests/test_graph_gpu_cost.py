@@ -13,14 +13,10 @@ import pytest
 from eventad.cli import main
 from eventad.runtime.capacity.budget import BudgetOptions, StreamLoad
 from eventad.runtime.capacity.chip_profiles import load_profile
-from eventad.runtime.capacity.graph_gpu_cost import (
-    CHUNK,
-    feature_cost,
-    graph_cost,
-    measure_structure,
-    window_stats,
-)
+from eventad.runtime.capacity.graph_gpu_cost import feature_cost, graph_cost
 from eventad.runtime.capacity.graph_split import split_budget_report, split_row
+from eventad.runtime.capacity.graph_structure_stats import measure_structure, window_stats
+from eventad.runtime.graph.fixed_degree import CHUNK
 from tests.conftest import random_events
 
 AGX = "jetson-agx-orin-64gb"

@@ -6,7 +6,7 @@ numba CSR path, per built-in config, on a simulated clip at the config's sensor 
 
 Per config: a random-init bundle (`eventad.benchmarks.fixtures.random_init_bundle`, unless
 ``--bundle``), one rush-out clip (seed 0, 60 frames) at its sensor size (unless ``--clip``), then
-runtime/capacity/graph_gpu_cost.measure_structure on up to 16 windows (with the one-thread
+runtime/capacity/graph_structure_stats.measure_structure on up to 16 windows (with the one-thread
 timing of the structure against the numba features unless ``--no-timing``) and graph_cost:
 ``graph_onnx`` and ``numba_csr`` totals per event (batch windows: x fps x window_us / 1e6),
 every step, and the structure statistics (slot width S_l vs mean degree, pooling rows).
@@ -44,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     from eventad.benchmarks.fixtures import random_init_bundle, simulated_clip
-    from eventad.runtime.capacity.graph_gpu_cost import graph_cost, measure_structure
+    from eventad.runtime.capacity.graph_gpu_cost import graph_cost
+    from eventad.runtime.capacity.graph_structure_stats import measure_structure
     from eventad.runtime.core.config import load_config
     from eventad.runtime.io.clip_folders import read_clip
     from eventad.runtime.model.bundle import load_bundle
