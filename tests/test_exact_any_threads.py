@@ -222,38 +222,13 @@ def test_four_threads_in_a_child_process(tmp_path):
     """This module again with numba allowed 4 threads (``NUMBA_NUM_THREADS=4``, more than this
     host's cores if need be), so the 4-thread cases above really run at 4."""
     import os
-    import subprocess
-    import sys
-    from pathlib import Path
-    from xml.etree import ElementTree
+
+    from tests.child_pytest import run_child_pytest
 
     if int(numba.config.NUMBA_NUM_THREADS) >= 4:
         pytest.skip("numba already allows 4 threads here: the cases above ran at 4")
-    root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, NUMBA_NUM_THREADS="4")
-    report = tmp_path / "junit.xml"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-p",
-            "no:cacheprovider",
-            f"--junitxml={report}",
-            __file__,
-            "-k",
-            "not four_threads",
-        ],  # fmt: skip
-        cwd=root,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=1800,
-        check=False,
-    )
-    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
-    suite = ElementTree.parse(report).getroot()
-    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
-    counts = {k: int(suite.get(k, 0)) for k in ("tests", "failures", "errors", "skipped")}
+    args = [__file__, "-k", "not four_threads"]
+    counts = run_child_pytest(args, env, tmp_path / "junit.xml", timeout=1800)
     assert counts["tests"] >= 8 and counts["failures"] == counts["errors"] == 0, counts
     assert counts["skipped"] == 0, counts  # every case ran, at 4 threads where it asks for 4

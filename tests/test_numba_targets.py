@@ -18,17 +18,14 @@ tests/test_cross_target.py.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-from pathlib import Path
-from xml.etree import ElementTree
 
 import llvmlite.binding as llvm
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.child_pytest import run_child_pytest
+
 MODULES = ("tests/test_threads.py", "tests/test_int8_kernels.py",
-           "tests/test_incremental_fast_paths.py")  # fmt: skip
+           "tests/test_incremental_fast_paths.py", "tests/test_exact_any_threads.py")  # fmt: skip
 
 
 @pytest.mark.slow
@@ -40,28 +37,6 @@ def test_kernel_tests_pass_when_numba_compiles_for(cpu, tmp_path):
         pytest.skip("already inside a NUMBA_CPU_NAME run")
     env = dict(os.environ, NUMBA_CPU_NAME=cpu)
     env.pop("NUMBA_CPU_FEATURES", None)
-    report = tmp_path / "junit.xml"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-p",
-            "no:cacheprovider",
-            f"--junitxml={report}",
-            *MODULES,
-        ],  # fmt: skip
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=1200,
-        check=False,
-    )
-    tail = (proc.stdout + proc.stderr)[-4000:]
-    assert proc.returncode == 0, f"NUMBA_CPU_NAME={cpu}:\n{tail}"
-    suite = ElementTree.parse(report).getroot()
-    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
-    counts = {k: int(suite.get(k, 0)) for k in ("tests", "failures", "errors", "skipped")}
+    counts = run_child_pytest(list(MODULES), env, tmp_path / "junit.xml", timeout=1200)
     ran = counts["tests"] - counts["skipped"]
     assert ran >= 20 and counts["failures"] == counts["errors"] == 0, counts  # really ran
