@@ -224,7 +224,7 @@ class RecordingBackend:
         if self.shapes is None:
             return self.gnn.run(events, fusion_maps)
         graphs = self.gnn.structure(events)
-        self.shapes.add(self.gnn, events, fusion_maps, graphs)
+        self.shapes.add(graphs)
         return self.gnn.run(events, fusion_maps, graphs)
 
     def head(self, feats, boxes, h_event, h_box):
@@ -262,7 +262,7 @@ def record(
     net = None
     if observe_graph:
         net, rec.observers = observed_network(base.gnn, seed=seed)
-    shapes = ShapeRecorder(bundle.manifest["graph"]) if graph_shapes else None
+    shapes = ShapeRecorder() if graph_shapes else None
     backend = RecordingBackend(base, rec, net, keep_windows, shapes)
     cfg = bundle.config
     total = sum(sl.count for sl in clip_slices)

@@ -2,9 +2,9 @@
 
 Every dynamic dim of graph.onnx (runtime/graph/onnx_inputs.py) per level l: ``N{l}`` nodes,
 ``S{l}`` slots (the largest in-degree), ``R{l}`` / ``P{l}`` rows / runs of the pooling tables.
-`ShapeRecorder` reads them off the feeds `graph_feeds` builds for a window's structure (what the
-runtime would feed); `shape_stats` takes p50 / p99 / max over the calibration windows, and
-`profile_shapes` writes TensorRT's optimization profile:
+`ShapeRecorder` reads them off a window's structure (`structure_dims`: the sizes of the inputs
+`graph_feeds` builds, what the runtime would feed); `shape_stats` takes p50 / p99 / max over
+the calibration windows, and `profile_shapes` writes TensorRT's optimization profile:
 
     min = 1 for every dim   (any window down to one node per level; an empty window never
                              reaches graph.onnx)
@@ -21,45 +21,22 @@ from typing import Any
 import numpy as np
 import onnx
 
-from eventad.runtime.graph.onnx_inputs import N_LEVELS, graph_feeds, level_specs
+from eventad.runtime.graph.onnx_inputs import structure_dims
 
-# dim name -> (input whose shape holds it, axis)
-_DIM_SOURCES = {
-    "N": ("pos", 0),
-    "S": ("src", 1),
-    "R": ("chunks", 0),
-    "P": ("groups", 1),
-}
 STATS = ("p50", "p99", "max")
 
 
-def feed_dims(feeds: Mapping[str, np.ndarray]) -> dict[str, int]:
-    """The dynamic dims (``N0``, ``S0``, ``R0``, ``P0``, ``N1``, ...) of graph.onnx feeds."""
-    out = {}
-    for lv in range(N_LEVELS):
-        for dim, (stem, axis) in _DIM_SOURCES.items():
-            a = feeds.get(f"{stem}{lv}")
-            if a is not None:
-                out[f"{dim}{lv}"] = int(a.shape[axis])
-    return out
-
-
 class ShapeRecorder:
-    """`feed_dims` of every non-empty window seen (``meta``: the bundle's ``graph`` section)."""
+    """graph.onnx's dynamic dims (`onnx_inputs.structure_dims`) of every non-empty window seen."""
 
-    def __init__(self, meta: Mapping[str, Any]) -> None:
-        self.specs = level_specs(dict(meta))
-        self.kernel_size = int(meta["kernel_size"])
+    def __init__(self) -> None:
         self.windows: list[dict[str, int]] = []
 
-    def add(self, net, events: np.ndarray, fusion_maps, graphs) -> None:
-        """Record one window (``graphs``: ``net.structure(events)``, a `GraphNetwork` ``net``)."""
-        if events.shape[0] == 0:
+    def add(self, graphs: list | None) -> None:
+        """Record one window's structure (``net.structure(events)``; None or no event: skipped)."""
+        if not graphs or graphs[0].pos.shape[0] == 0:
             return
-        p = net.params
-        samples = net.image_samples(events, fusion_maps, graphs)
-        feeds = graph_feeds(self.specs, graphs, samples, p.width, p.height, self.kernel_size)
-        self.windows.append(feed_dims(feeds))
+        self.windows.append(structure_dims(graphs))
 
 
 def shape_stats(windows: Sequence[Mapping[str, int]]) -> dict[str, Any]:

@@ -230,17 +230,17 @@ def test_shape_profile_is_the_feeds_of_the_windows(tiny_graph, tiny_bundle):
     trtexec_commands writes the graph.onnx line from them, and none without shapes."""
     arrays, meta, _, windows = tiny_graph
     net = GraphNetwork.from_arrays(arrays, meta)
-    rec = ShapeRecorder(meta)
+    rec = ShapeRecorder()
     feeds = []
     for events, maps in windows:
         graphs = net.structure(events)
-        rec.add(net, events, maps, graphs)
+        rec.add(graphs)
         p = net.params
         samples = net.image_samples(events, maps, graphs)
         feeds.append(
             graph_feeds(level_specs(meta), graphs, samples, p.width, p.height, meta["kernel_size"])
         )
-    rec.add(net, windows[0][0][:0], windows[0][1], None)  # an empty window is not measured
+    rec.add(net.structure(windows[0][0][:0]))  # an empty window is not measured
     stats = shape_stats(rec.windows)
     assert stats["windows"] == 2
     q_arrays, q_meta = _int8(tiny_graph)

@@ -20,7 +20,7 @@ import numpy as np
 
 from eventad.runtime.core.errors import InputError
 from eventad.runtime.graph.fixed_degree import CHUNK
-from eventad.runtime.graph.onnx_inputs import N_LEVELS
+from eventad.runtime.graph.onnx_inputs import N_LEVELS, structure_dims
 
 #: the CPU's part of --graph-engine onnx over the numba features' time on the same windows, one
 #: thread, for a budget without a measured stream: the larger of tiny's 0.82 and paper's 0.42
@@ -119,16 +119,12 @@ def _windows(t: np.ndarray, w: int, max_windows: int) -> np.ndarray:
 
 def _window_counts(graphs: list) -> list[list[float]]:
     """[N, E, N S, R, N_next P, S] per level of one window's structure."""
-    from eventad.runtime.graph.fixed_degree import neighbour_slots, pool_tables
-
+    dims = structure_dims(graphs)
     out = []
-    for g in graphs:
-        n = int(g.pos.shape[0])
-        s = neighbour_slots(n, g.src, g.dst).width
-        rows = cells = 0
-        if g.pool is not None:
-            t = pool_tables(g.pool)
-            rows, cells = t.chunks.shape[0], t.groups.size
+    for lv, g in enumerate(graphs):
+        n, s = dims[f"N{lv}"], dims[f"S{lv}"]
+        rows = dims.get(f"R{lv}", 0)
+        cells = dims.get(f"N{lv + 1}", 0) * dims.get(f"P{lv}", 0) if g.pool is not None else 0
         out.append([n, int(g.src.shape[0]), n * s, rows, cells, s])
     out += [[0, 0, 0, 0, 0, 0]] * (N_LEVELS - len(out))
     return out

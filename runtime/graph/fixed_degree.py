@@ -45,13 +45,25 @@ class Slots:
         return int(self.src.shape[1])
 
 
+def slot_width(deg: np.ndarray) -> int:
+    """S: the largest in-degree ``deg`` [N] of a level, at least 1 (a padded slot)."""
+    return max(1, int(np.max(deg, initial=0)))
+
+
+def pool_dims(counts: np.ndarray, chunk: int = CHUNK) -> tuple[np.ndarray, int, int]:
+    """(runs per pooled node int64 [M], R = table rows (at least 1), P = the most runs) of a
+    pooling step whose pooled nodes have ``counts`` [M] members."""
+    runs = (np.asarray(counts, np.int64) + chunk - 1) // chunk
+    return runs, max(1, int(runs.sum())), max(1, int(np.max(runs, initial=0)))
+
+
 def neighbour_slots(n: int, src: np.ndarray, dst: np.ndarray) -> Slots:
     """Destination-major padded slots of the edges src -> dst of an ``n``-node graph."""
     src = np.asarray(src, np.int64)
     dst = np.asarray(dst, np.int64)
     order = np.argsort(dst, kind="stable")
     deg = np.bincount(dst, minlength=n) if n else np.zeros(0, np.int64)
-    width = max(1, int(deg.max(initial=0)))
+    width = slot_width(deg)
     starts = np.concatenate([[0], np.cumsum(deg)[:-1]]) if n else np.zeros(0, np.int64)
     d_sorted = dst[order]
     rank = np.arange(order.shape[0], dtype=np.int64) - starts[d_sorted]
@@ -114,8 +126,7 @@ def pool_tables(pool: PoolResult, chunk: int = CHUNK) -> PoolTables:
     """The tables of a pooling step from its members sorted by pooled node (order, starts)."""
     counts = np.asarray(pool.counts, np.int64)
     m = counts.shape[0]
-    runs = (counts + chunk - 1) // chunk  # rows of each pooled node
-    n_rows = max(1, int(runs.sum()))
+    runs, n_rows, p = pool_dims(counts, chunk)
     first_row = np.concatenate([[0], np.cumsum(runs)[:-1]]).astype(np.int64)
     chunks = np.zeros((n_rows, chunk), np.int32)
     chunk_valid = np.zeros((n_rows, chunk), np.float32)
@@ -126,7 +137,6 @@ def pool_tables(pool: PoolResult, chunk: int = CHUNK) -> PoolTables:
         row = first_row[owner] + k // chunk
         chunks[row, k % chunk] = pool.order
         chunk_valid[row, k % chunk] = 1.0
-    p = max(1, int(runs.max(initial=0)))
     groups = np.zeros((m, p), np.int32)
     group_valid = np.zeros((m, p), np.float32)
     if m:

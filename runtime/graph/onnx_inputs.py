@@ -28,7 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from eventad.runtime.core.errors import InputError
-from eventad.runtime.graph.fixed_degree import basis_slots, lut_rows, neighbour_slots, pool_tables
+from eventad.runtime.graph.fixed_degree import (
+    basis_slots,
+    lut_rows,
+    neighbour_slots,
+    pool_dims,
+    pool_tables,
+    slot_width,
+)
 
 N_LEVELS = 5
 DET_LEVELS = (3, 4)  # the graph detection head's scales run on layer4's and layer5's graphs
@@ -142,3 +149,17 @@ def graph_feeds(
             if spec.pool == "mean":
                 feeds[f"counts{lv}"] = t.counts
     return feeds
+
+
+def structure_dims(graphs: list) -> dict[str, int]:
+    """graph.onnx's dynamic dims for a window's structure (`graph_feeds` would build inputs of
+    these sizes), without building the feeds: ``N{l}`` nodes, ``S{l}`` slots, and for the
+    pooling after l ``R{l}`` table rows and ``P{l}`` runs."""
+    out: dict[str, int] = {}
+    for lv, g in enumerate(graphs):
+        n = int(g.pos.shape[0])
+        out[f"N{lv}"] = n
+        out[f"S{lv}"] = slot_width(np.bincount(np.asarray(g.dst, np.int64), minlength=n))
+        if g.pool is not None:
+            _, out[f"R{lv}"], out[f"P{lv}"] = pool_dims(g.pool.counts)
+    return out

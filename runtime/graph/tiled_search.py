@@ -143,6 +143,15 @@ def _by_tile(x, x1):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def scatter_rows(order, buf, nbr, k_max):  # pragma: no cover - compiled
+    """nbr[order[p], :k_max] = buf[p, :k_max]."""
+    for p in range(order.shape[0]):
+        i = order[p]
+        for j in range(k_max):
+            nbr[i, j] = buf[p, j]
+
+
+@numba.njit(cache=True, nogil=True)
 def search_tiles_serial(
     x,
     y,
@@ -181,10 +190,7 @@ def search_tiles_serial(
             k, x, y, t, seq0, tcol, base, lo, no_cut, ring, head, ring_t, x0[k], x1[k], xlo[k],
             xhi[k], height, dxs, dys, gate, k_max, buf, start[k],
         )  # fmt: skip
-    for p in range(order.shape[0]):
-        i = order[p]
-        for j in range(k_max):
-            nbr[i, j] = buf[p, j]
+    scatter_rows(order, buf, nbr, k_max)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -219,15 +225,6 @@ def search_one_tile(
         k, x, y, t, seq0, tcol, base, lo, no_cut, ring, head, ring_t, x0[k], x1[k], xlo[k],
         xhi[k], height, dxs, dys, gate, k_max, buf, start[k],
     )  # fmt: skip
-
-
-@numba.njit(cache=True, nogil=True)
-def scatter_rows(order, buf, nbr, k_max):  # pragma: no cover - compiled
-    """nbr[order[p], :k_max] = buf[p, :k_max]."""
-    for p in range(order.shape[0]):
-        i = order[p]
-        for j in range(k_max):
-            nbr[i, j] = buf[p, j]
 
 
 def run_tiles(
