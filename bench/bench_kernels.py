@@ -43,42 +43,9 @@ from eventad.runtime.graph import message_kernels as kernels
 OLD_FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}
 
 
-@numba.njit(inline="always", fastmath=OLD_FASTMATH)
-def _old_row(feats, src, widx, ptr, table, out, acc, i):  # pragma: no cover - compiled
-    """Row i, heap scratch acc [2, C_out]: two partials (even / odd c) if C_out <= 16."""
-    c_in = feats.shape[1]
-    c_out = out.shape[1]
-    for o in range(c_out):
-        acc[0, o] = 0.0
-        acc[1, o] = 0.0
-    if c_out <= 16:
-        c2 = c_in - c_in % 2
-        for e in range(ptr[i], ptr[i + 1]):
-            s = src[e]
-            w = widx[e]
-            for c in range(0, c2, 2):
-                v0 = feats[s, c]
-                v1 = feats[s, c + 1]
-                for o in range(c_out):
-                    acc[0, o] += v0 * table[w, c, o]
-                    acc[1, o] += v1 * table[w, c + 1, o]
-            if c2 < c_in:
-                v0 = feats[s, c2]
-                for o in range(c_out):
-                    acc[0, o] += v0 * table[w, c2, o]
-        for o in range(c_out):
-            out[i, o] += acc[0, o] + acc[1, o]
-    else:
-        for e in range(ptr[i], ptr[i + 1]):
-            s = src[e]
-            w = widx[e]
-            for c in range(c_in):
-                v = feats[s, c]
-                if v != 0.0:
-                    for o in range(c_out):
-                        acc[0, o] += v * table[w, c, o]
-        for o in range(c_out):
-            out[i, o] += acc[0, o]
+# The old row is the runtime's generic row loop (`_row_generic`: two partials for C_out <= 16,
+# zero skipping above) compiled with the old fastmath flags: the same loop, not a copy.
+_old_row = numba.njit(inline="always", fastmath=OLD_FASTMATH)(kernels._row_generic.py_func)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=OLD_FASTMATH)
