@@ -160,25 +160,48 @@ def _maps(net, rng: np.random.Generator) -> list[np.ndarray]:
     ]
 
 
-def _state_digests(net, ev: np.ndarray, tiles: int, n_threads: int, lazy: bool) -> list[str]:
+def _state_digests(
+    net,
+    ev: np.ndarray,
+    tiles: int,
+    n_threads: int,
+    lazy: bool,
+    pipeline: bool = False,
+    read_every: int = 1,
+    seen: dict | None = None,
+) -> list[str]:
     """SHA-256 of every stage's positions, edges, features and hidden features after each
-    micro-batch (5 ms steps into a 20 ms window, a new frame every 4 steps)."""
+    ``read_every``-th micro-batch (5 ms steps into a 20 ms window, a new frame every 4 steps;
+    "" for the steps not read). ``seen``: filled with the MAC total, the sum of what the updates
+    and the last flush reported, and how many updates left stages 1..4 running (pipelined)."""
     rng = np.random.default_rng(11)
     out = []
+    reports = []
+    running = 0
     with at_threads(n_threads):
-        gnn = IncrementalGNN(net, 20_000, capacity=64, lazy=lazy, tiles=tiles)
+        gnn = IncrementalGNN(net, 20_000, capacity=64, lazy=lazy, tiles=tiles, pipeline=pipeline)
         t = ev["t"]
         for step, t_end in enumerate(range(int(t[0]) + 5_000, int(t[-1]) + 5_001, 5_000)):
             if step % 4 == 0:
                 gnn.set_frame(_maps(net, rng))
             lo, hi = np.searchsorted(t, [t_end - 5_000, t_end], side="right")
-            gnn.update(ev[lo:hi], t_end)
+            reports.append(gnn.update(ev[lo:hi], t_end))
+            running += gnn._background is not None
+            if step % read_every:
+                out.append("")
+                continue
             h = hashlib.sha256()
             for s in range(len(net.stages)):
                 g = gnn.stage(s)
                 for a in (g.pos, g.src, g.dst, g.feats, gnn.stage_hidden(s)):
                     h.update(np.ascontiguousarray(a).tobytes())
             out.append(h.hexdigest())
+        last = gnn.flush()  # pipelined: completes the last update's stats, returns None
+        reports += [last] if last is not None else []
+        if seen is not None:
+            reported = [r.macs.total() for r in reports]
+            seen.update(macs=gnn.macs.total(), reported=sum(reported), per_update=reported)
+            seen.update(running=running)
     return out
 
 
@@ -199,6 +222,56 @@ def test_incremental_state_same_bits_any_threads_and_tiles(net, parallel_always,
                 tiles,
             )
     assert _state_digests(net, ev, 8, 2, lazy=True) == ref
+
+
+def test_pipelined_state_same_bits_any_threads(net, parallel_always, monkeypatch):
+    """Pipelined (stages 1..4 of an update beside the next one, read every third update so the
+    worker really runs beside the updates between reads): the eager bits at every read, the
+    same MAC total and per-update MACs (an update's stats complete once its stages 1..4 are
+    waited for); at 1 thread it runs as the eager runtime."""
+    from eventad.runtime.incremental import update_kernels
+
+    monkeypatch.setattr(update_kernels, "PARALLEL_MIN_ROWS", 1)
+    rng = np.random.default_rng(5)
+    ev = random_events(rng, 6000, 320, 240, duration_us=60_000, clustered=True)
+    eager: dict = {}
+    ref = _state_digests(net, ev, 1, 1, lazy=False, read_every=3, seen=eager)
+    assert sum(bool(d) for d in ref) >= 4
+    assert eager["running"] == 0 and eager["reported"] == eager["macs"]
+    for n_threads in THREADS:
+        seen: dict = {}
+        got = _state_digests(net, ev, 3, n_threads, False, pipeline=True, read_every=3, seen=seen)
+        assert got == ref, n_threads
+        assert seen["macs"] == seen["reported"] == eager["macs"], (n_threads, seen, eager)
+        assert seen["per_update"] == eager["per_update"]  # each update's own work, complete
+        in_effect = min(n_threads, int(numba.config.NUMBA_NUM_THREADS))
+        # every update but those with nothing to pool left its stages on the worker
+        assert (seen["running"] >= len(ref) // 2) if in_effect > 1 else seen["running"] == 0
+
+
+def test_pipelined_worker_errors_raise_at_the_next_call(net, monkeypatch):
+    """An error in the worker's stages 1..4 is raised by the next call that waits for them, and
+    pipelined and lazy modes exclude each other."""
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.incremental import network
+
+    rng = np.random.default_rng(2)
+    ev = random_events(rng, 400, 320, 240, duration_us=20_000)
+    with pytest.raises(InputError, match="pipeline"):
+        IncrementalGNN(net, 20_000, lazy=True, pipeline=True)
+    with at_threads(2) as n:
+        if n < 2:
+            pytest.skip("numba allows one thread here")
+        gnn = IncrementalGNN(net, 20_000, pipeline=True)
+        gnn.set_frame(_maps(net, rng))
+
+        def broken(self, *args):
+            raise RuntimeError("stages 1..4 failed")
+
+        monkeypatch.setattr(network.IncrementalGNN, "_compute_levels", broken)
+        gnn.update(ev[:200], int(ev["t"][199]))
+        with pytest.raises(RuntimeError, match="stages 1..4 failed"):
+            gnn.stage(4)
 
 
 @pytest.mark.parametrize(

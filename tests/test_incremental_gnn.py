@@ -238,35 +238,48 @@ def test_macs_of_a_full_pass_equal_the_batch_count(net, rng):
 
 def test_stage_timer_sees_every_part_and_changes_nothing(net, rng):
     """The runtime's own per-part timer (what `eventad bench async` reads): every part of
-    UPDATE_PARTS is entered and timed, lazy flushes count as stages1_4, and the outputs are
-    the bits of an untimed run."""
+    UPDATE_PARTS is entered and timed (lazy flushes count as stages1_4; the wait for the
+    worker only in pipelined mode, at 2 threads), and the outputs are the bits of an untimed
+    run."""
+    from eventad.runtime.core import threads
     from eventad.runtime.core.progress import StageTimer
     from eventad.runtime.incremental.network import UPDATE_PARTS
 
     ev = random_events(rng, 4000, 320, 240, duration_us=40_000)
     maps = _random_maps(net, rng)
-    plain, timed = IncrementalGNN(net, 30_000), IncrementalGNN(net, 30_000, lazy=True)
-    timed.timer = StageTimer(UPDATE_PARTS)
-    entered: list[str] = []
-    original = timed.timer.part
+    plain = IncrementalGNN(net, 30_000)
+    timed = IncrementalGNN(net, 30_000, lazy=True)
+    piped = IncrementalGNN(net, 30_000, pipeline=True)
+    entered: dict[int, list[str]] = {id(timed): [], id(piped): []}
+    for inc in (timed, piped):
+        inc.timer = StageTimer(UPDATE_PARTS)
+        original = inc.timer.part
 
-    def spy(name):
-        entered.append(name)
-        return original(name)
+        def spy(name, seen=entered[id(inc)], original=original):
+            seen.append(name)
+            return original(name)
 
-    timed.timer.part = spy
-    for inc in (plain, timed):
-        inc.set_frame(maps)
-        for chunk in np.array_split(ev, 4):
-            inc.update(chunk)
-        inc.flush()
+        inc.timer.part = spy
+    with threads.use_threads(2) as n:
+        for inc in (plain, timed, piped):
+            inc.set_frame(maps)
+            for chunk in np.array_split(ev, 4):
+                inc.update(chunk)
+            inc.flush()
+    lazy_parts = set(UPDATE_PARTS) - {"stages1_4_wait"}
     assert set(timed.timer.seconds) == set(UPDATE_PARTS)
-    assert set(entered) == set(UPDATE_PARTS) and entered.count("stages1_4") == 1  # one flush
-    assert all(v > 0 for v in timed.timer.seconds.values())
+    assert set(entered[id(timed)]) == lazy_parts
+    assert entered[id(timed)].count("stages1_4") == 1  # one flush
+    assert all(timed.timer.seconds[k] > 0 for k in lazy_parts)
+    if n > 1:  # four updates, each one's stages 1..4 on the worker, each waited for once
+        assert set(entered[id(piped)]) == set(UPDATE_PARTS)
+        assert entered[id(piped)].count("stages1_4") == 4
+        assert entered[id(piped)].count("stages1_4_wait") == 4
     for s in range(5):
-        a, b = plain.stage(s), timed.stage(s)
-        np.testing.assert_array_equal(a.pos, b.pos)
-        np.testing.assert_array_equal(a.feats, b.feats)
+        a = plain.stage(s)
+        for b in (timed.stage(s), piped.stage(s)):
+            np.testing.assert_array_equal(a.pos, b.pos)
+            np.testing.assert_array_equal(a.feats, b.feats)
 
 
 def test_expiry_empties_the_state(net, rng):

@@ -76,7 +76,7 @@ def feed_updates(gnn, events, t0: int, t1: int, step_us: int, record: list | Non
 
     import numpy as np
 
-    t = events["t"]
+    t = np.ascontiguousarray(events["t"])  # a structured array's field: searchsorted copies it
     total = 0.0
     b = t0
     while b < t1:
@@ -93,12 +93,25 @@ def feed_updates(gnn, events, t0: int, t1: int, step_us: int, record: list | Non
 
 
 def throughput(
-    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int, warm_us: int = 100_000
+    net,
+    events,
+    window_us: int,
+    micro_us: int,
+    t_start: int,
+    stream_us: int,
+    warm_us: int = 100_000,
+    pipeline: bool = False,
 ) -> dict:
     """Full-speed updates of ``micro_us`` into ``window_us`` over ``stream_us`` of events.
 
     The row store is sized up front for the stream's largest window plus micro-batch (as a
-    deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing."""
+    deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing.
+    ``pipeline``: stages 1..4 run beside the next update (`IncrementalGNN(pipeline=True)`); the
+    wall time then ends when the last update's stages are done, and their part times
+    (``stages1_4`` and the pooled stages' spline kernels) overlap the others: ``stage_ms``
+    "other" leaves them out, ``stages1_4_wait`` is what the updates waited for them."""
+    import time
+
     import numpy as np
 
     from eventad.runtime.core.progress import StageTimer
@@ -110,9 +123,15 @@ def throughput(
     upto = np.searchsorted(t, ticks, side="right")
     live = upto - np.searchsorted(t, ticks - window_us, side="right")
     need = 2 * int(live.max() + np.diff(upto).max(initial=0))
-    gnn = IncrementalGNN(net, window_us, capacity=max(4096, 1 << max(need - 1, 1).bit_length()))
+    gnn = IncrementalGNN(
+        net,
+        window_us,
+        capacity=max(4096, 1 << max(need - 1, 1).bit_length()),
+        pipeline=pipeline,
+    )
     gnn.set_frame(random_maps(net))
     feed_updates(gnn, events, t_start - warm_us, t_start, micro_us)  # warm (and compile)
+    gnn.wait()  # pipelined: the warm-up's last stages 1..4 stay out of the counts below
     convs = [c for pair in gnn.convs for c in pair]
     sec0 = {c.key: c.seconds for c in convs}
     search0 = gnn.graph.search_seconds
@@ -122,6 +141,9 @@ def throughput(
     # search is taken out of graph_build, the spline kernels out of stage0 / stages1_4 below
     gnn.timer = StageTimer(UPDATE_PARTS)
     wall = feed_updates(gnn, events, t_start, t_start + stream_us, micro_us, rec)
+    t_a = time.perf_counter()
+    gnn.wait()  # pipelined: the last update's stages 1..4
+    wall += time.perf_counter() - t_a
     gnn.timer, parts = None, gnn.timer.seconds
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
@@ -139,7 +161,8 @@ def throughput(
     if "stages1_4" in stage_ms:
         stage_ms["stages1_4"] -= sum(v for k, v in spline.items() if k != first)
     stage_ms.update({f"{k}.spline": v for k, v in spline.items()})
-    stage_ms["other"] = 1e3 * wall / ups - sum(stage_ms.values())
+    beside = {"stages1_4"} | {f"{k}.spline" for k in spline if k != first} if pipeline else set()
+    stage_ms["other"] = 1e3 * wall / ups - sum(v for k, v in stage_ms.items() if k not in beside)
     stage_ms["total"] = 1e3 * wall / ups
     macs = gnn.macs.minus(mac0)
     lut_keys = [c.key for c in convs if not c.kernel]
@@ -151,6 +174,7 @@ def throughput(
     lut_s = sum(c.seconds - sec0[c.key] for c in convs if not c.kernel)
     lat = np.array([r[0] for r in rec]) * 1e3
     return {
+        "pipeline": bool(pipeline),
         "events": n,
         "wall_s": wall,
         "events_per_s": n / wall if wall else 0.0,
@@ -185,6 +209,8 @@ def _digest(gnn) -> str:
     return h.hexdigest()
 
 
+#: `thread_scaling`'s key of the pipelined run at every core
+PIPELINED = "pipelined"
 PREDICT_CORES = (4, 8, 12)  # Amdahl predictions: 12 = AGX Orin's Cortex-A78AE cores
 #: parts of an update (``stage_ms`` keys) whose work is split over the graph threads, besides
 #: the spline kernels (``*.spline``): the tiled neighbour search
@@ -262,18 +288,24 @@ def thread_scaling(
     times (medians), the outputs compared bitwise, and Amdahl's model: from the totals,
     parallel fraction p = (1 - t_n/t_1) / (1 - 1/n), speedup(k) = 1 / ((1 - p) + p / k); and
     from the parts of an update (`stage_scaling`), with the host's parallel speedup measured
-    in the same run."""
+    in the same run. With more than one core, every core pipelined too
+    (`IncrementalGNN(pipeline=True)`: stages 1..4 beside the next update), in the same
+    alternation: ``pipelined`` holds that run and its speedups over 1 thread and over the
+    eager run at every core."""
     from eventad.benchmarks import parallel_probe
     from eventad.runtime.core import threads as graph_threads
 
     n_max = graph_threads.max_threads()
     threads = sorted({1, n_max})
-    all_runs: dict[str, list[dict]] = {str(k): [] for k in threads}
+    modes = [(str(k), k, False) for k in threads]
+    if n_max > 1:
+        modes.append((PIPELINED, n_max, True))
+    all_runs: dict[str, list[dict]] = {key: [] for key, _, _ in modes}
     for _ in range(max(1, int(repeats))):
-        for k in threads:
+        for key, k, pipe in modes:
             with graph_threads.use_threads(k):
-                all_runs[str(k)].append(
-                    throughput(net, events, window_us, micro_us, t_start, stream_us)
+                all_runs[key].append(
+                    throughput(net, events, window_us, micro_us, t_start, stream_us, pipeline=pipe)
                 )
     runs = {}
     for k, rs in all_runs.items():  # the run of median events/s, with median stage times
@@ -285,6 +317,15 @@ def thread_scaling(
         med["events_per_s_repeats"] = [r["events_per_s"] for r in rs]
         runs[k] = med
     digests = {r["output_digest"] for rs in all_runs.values() for r in rs}
+    pipelined = runs.pop(PIPELINED, None)
+    if pipelined is not None:
+        pipelined = {
+            "threads": n_max,
+            "events_per_s": pipelined["events_per_s"],
+            "speedup_vs_1_thread": _speedup(pipelined, runs["1"]),
+            "speedup_vs_eager": _speedup(pipelined, runs[str(n_max)]),
+            "run": pipelined,
+        }
     model: dict = {"threads_measured": threads, "repeats": max(1, int(repeats))}
     if n_max > 1:
         t1 = runs["1"]["wall_s"] / max(runs["1"]["events"], 1)
@@ -303,7 +344,18 @@ def thread_scaling(
             n_max,
             parallel_probe.host_parallel_speedup(n_max),
         )
-    return {"threads": threads, "runs": runs, "identical": len(digests) == 1, "model": model}
+    return {
+        "threads": threads,
+        "runs": runs,
+        "pipelined": pipelined,
+        "identical": len(digests) == 1,
+        "model": model,
+    }
+
+
+def _speedup(run: dict, base: dict) -> float:
+    """events/s of ``run`` over ``base`` (0.0 when ``base`` processed nothing)."""
+    return run["events_per_s"] / base["events_per_s"] if base["events_per_s"] else 0.0
 
 
 def constant_rate_events(
@@ -761,6 +813,10 @@ def run_all(
             "thread_speedup": {
                 "50ms": _ratio(by_threads["runs"], n_max),
                 "5ms": _ratio(by_threads_5["runs"], n_max),
+            },
+            "events_per_s_pipelined": {
+                "50ms": by_threads["pipelined"],
+                "5ms": by_threads_5["pipelined"],
             },
             "identical_across_threads": by_threads["identical"] and by_threads_5["identical"],
             "scaling_model": by_threads["model"],

@@ -9,7 +9,10 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   50 ms micro-batches on every core; ``events_per_s_by_threads`` {"1", "<cores>"} the same at 1
   thread and at every core, ``events_per_s_by_threads_5ms`` at 5 ms micro-batches, each the
   median of ``--repeats`` alternating runs (``thread_speedup`` {"50ms", "5ms"}: their ratio;
-  ``identical_across_threads``: the outputs' SHA-256 agree in every run);
+  ``identical_across_threads``: the outputs' SHA-256 agree in every run, the pipelined runs
+  included); ``events_per_s_pipelined`` {"50ms", "5ms"}: every core with stages 1..4 of each
+  update beside the next one (``IncrementalGNN(pipeline=True)``), in the same alternation, and
+  its speedups over 1 thread and over the eager run at every core;
   ``scaling_model`` / ``scaling_model_5ms``: Amdahl's law fitted to the totals
   (``parallel_fraction``, ``predicted_speedup`` at 4, 8, 12 cores) and, under ``stages``, per
   part of an update its serial (1 thread) and parallel ms, speedup and share p, the update's p
@@ -185,6 +188,14 @@ def format_human(r: dict) -> str:
             bt, model = c.get(key, {}), c.get(mkey, {})
             if bt:
                 lines.append(f"        {label} by threads: " + _scaling_line(bt, model))
+            pipe = (c.get("events_per_s_pipelined") or {}).get(label.strip().replace(" ", ""))
+            if pipe:
+                lines.append(
+                    f"        {label} pipelined ({pipe['threads']} threads, stages 1..4 beside "
+                    f"the next update): {pipe['events_per_s']:.0f} ev/s, "
+                    f"{pipe['speedup_vs_1_thread']:.2f}x 1 thread, "
+                    f"{pipe['speedup_vs_eager']:.2f}x eager"
+                )
             st = model.get("stages")
             if st and label == "50 ms":
                 lines.append(

@@ -43,6 +43,7 @@ _BLAS_FIRST = None  # the first threadpool_limits object: it restores the librar
 _LISTENERS: list[Callable[[int | None], None]] = []
 _POOL: ThreadPoolExecutor | None = None  # worker threads of `run_each` (made at first use)
 _POOL_WORKERS = [0]  # its worker count
+_BACKGROUND: ThreadPoolExecutor | None = None  # the one worker of `background` (first use)
 
 
 def _set_blas_threads(n: int | None) -> None:
@@ -170,3 +171,14 @@ def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> N
     drain()
     for f in futures:
         f.result()
+
+
+def background() -> ThreadPoolExecutor:
+    """The process's one background worker thread (made at first use): work submitted to it
+    runs in submission order beside the caller (the pipelined asynchronous runtime's stages
+    1..4, runtime/incremental/network.py). Its graph kernels use the process-wide count."""
+    global _BACKGROUND
+    with _LOCK:
+        if _BACKGROUND is None:
+            _BACKGROUND = ThreadPoolExecutor(1, thread_name_prefix="graph-stages")
+        return _BACKGROUND

@@ -41,6 +41,18 @@ at the next read (``stage(i >= 1)``, ``stage_hidden``, ``output``, ``flush``) fo
 what the pending updates changed, against the snapshot taken at the first of them. Recomputed
 rows are computed from scratch, so every read equals the eager runtime bit for bit.
 
+Pipelined mode (``pipeline=True``, eager only): when the graph kernels have more than one
+thread, stages 1..4 of an update run on a worker thread (runtime/core/threads.py
+``background``) and ``update`` returns at once; the next update's neighbour search, image
+sampling and stage 0 run beside them, and it waits for them before pool 1 (which writes what they
+read). Every read (``stage``, ``stage_hidden``, ``output``, ``flush``, ``set_frame``) waits first.
+The two lanes share no state (stage 0 reads and writes the event rows, stages 1..4 the pooled
+levels, each with its own MAC counter), so the bits are those of the eager runtime. What it
+changes is the accounting: an update's ``UpdateStats`` hold stage 0 and pool 1 of that update and
+its stages 1..4 once they are waited for (by the next update, a read, ``flush``), so read an
+update's stats after that. In lazy mode, stages 1..4 that a read computes are reported by the
+next ``update`` or ``flush``; in every mode the reports add up to ``macs``.
+
 Bookkeeping (CSR construction, voxel-pair counts, max pooling, members by voxel) runs in the
 numba kernels of runtime/incremental/update_kernels.py.
 
@@ -65,6 +77,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 
@@ -440,8 +453,9 @@ def _rows_changed(new: np.ndarray, old: np.ndarray) -> np.ndarray:
 
 #: the parts of an update an `IncrementalGNN.timer` sees: neighbour search and expiry, image
 #: sampling and voxel ids of the new events, conv1 (CSR, skip, ReLU, its kernels), pool 1
-#: (members, pooled inputs, level-1 edges), layers 2..5 with pooling 2..4 (also in flush)
-UPDATE_PARTS = ("graph_build", "insert_rows", "stage0", "pool1", "stages1_4")
+#: (members, pooled inputs, level-1 edges), layers 2..5 with pooling 2..4 (also in flush; on the
+#: worker thread in pipelined mode, beside the next update), and the wait for them (pipelined)
+UPDATE_PARTS = ("graph_build", "insert_rows", "stage0", "pool1", "stages1_4", "stages1_4_wait")
 
 
 class IncrementalGNN:
@@ -451,7 +465,9 @@ class IncrementalGNN:
     events with ``t <= t_now - window_us``; ``set_frame(maps)`` makes the 5 fusion maps of a
     new RGB frame current. ``stage(i)`` returns stage i's nodes in batch order. ``tiles``: the
     neighbour search's column tiles (runtime/graph/tiled_search.py; any count gives the same
-    bits, as does any thread count).
+    bits, as does any thread count). ``pipeline``: stages 1..4 of an update run beside the next
+    update on a worker thread (module docstring; same bits, eager mode only; with one graph
+    thread it runs as the eager runtime).
     """
 
     def __init__(
@@ -462,6 +478,7 @@ class IncrementalGNN:
         capacity: int = 4096,
         lazy: bool = False,
         tiles: int | None = None,
+        pipeline: bool = False,
     ) -> None:
         if frame_policy not in FRAME_POLICIES:
             raise InputError(
@@ -490,7 +507,21 @@ class IncrementalGNN:
                 expected="a float32 graph (an `eventad export` bundle)",
                 hint="run an int8 bundle with --mode batch",
             )
+        if pipeline and lazy:
+            raise InputError(
+                "pipeline",
+                "the pipelined runtime computes stages 1..4 after every update; lazy mode "
+                "computes them at the next read",
+                expected="pipeline=False with lazy=True",
+                got="pipeline=True, lazy=True",
+            )
         self.net = net
+        self.pipeline = bool(pipeline)
+        # stages 1..4 of the last update on the worker thread (pipelined mode) and that update's
+        # stats (completed when they are waited for); lazy stages 1..4 computed by reads and
+        # not reported yet
+        self._background: tuple[Future, UpdateStats] | None = None
+        self._unreported: tuple[dict[str, int], MacCounter] = ({}, MacCounter())
         self.window_us = int(window_us)
         self.frame_policy = frame_policy
         self.capacity = capacity
@@ -515,6 +546,7 @@ class IncrementalGNN:
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
+        self._wait_stages()
         net = self.net
         self.graph = IncrementalEventGraph(net.params, self.window_us, self.capacity, self.tiles)
         st0 = net.stages[0]
@@ -570,6 +602,7 @@ class IncrementalGNN:
             raise InputError(
                 "maps", "", expected=f"{len(self.net.stages)} fusion maps", got=len(maps)
             )
+        self._wait_stages()
         self.frame_index += 1
         # channel-last [h, w, C] (runtime/graph/sampling.py): a node's corner reads are contiguous
         self.frames[self.frame_index] = [channel_last(m) for m in maps]
@@ -625,7 +658,9 @@ class IncrementalGNN:
         """Insert a micro-batch, expire old events, bring every stage up to date.
 
         Lazy mode: stage 0 and the stage-1 structure (members, pooled inputs, positions,
-        edges) are brought up to date; stages 1..4 wait for the next read (``flush``)."""
+        edges) are brought up to date; stages 1..4 wait for the next read (``flush``).
+        Pipelined mode: stages 1..4 run on the worker; the returned stats get their rows and
+        MACs when they are waited for (by the next update, a read or ``flush``)."""
         before = self.macs.copy()
         g = self.graph
         with self._part("graph_build"):
@@ -638,6 +673,9 @@ class IncrementalGNN:
         re_seq, re_old = delta.researched, delta.old_nbr
         with self._part("stage0"):
             changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, re_seq, rows)
+        # the previous update's stages 1..4 (pipelined): their MACs join `macs`, not this update's
+        earlier = self._wait_stages()
+        background = False
         if self.levels:
             with self._part("pool1"):
                 touched, edge_dst = self._pool1(
@@ -650,11 +688,59 @@ class IncrementalGNN:
                     _union(self._pending[0], touched),
                     _union(self._pending[1], edge_dst),
                 )
-            if not self.lazy:
+            background = self.pipeline and threads.apply() > 1
+            if not background and not self.lazy:
                 with self._part("stages1_4"):
-                    self._compute_levels(rows)
-        self._drop_old_frames()
-        return UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, rows, self.macs.minus(before))
+                    self._compute_levels(self._take_pending(), rows, self.macs)
+        self._drop_old_frames()  # before the worker reads the frames
+        macs = self.macs.minus(before).minus(earlier)
+        # lazy mode: stages 1..4 that a read computed since the last report (already in `before`)
+        read_rows, read_macs = self._take_unreported()
+        read_rows.update(rows)
+        for key, n in read_macs.counts.items():
+            macs.add(key, n)
+        stats = UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, read_rows, macs)
+        if background:
+            self._start_stages(stats)
+        return stats
+
+    def _take_unreported(self) -> tuple[dict[str, int], MacCounter]:
+        """Rows and MACs of lazy stages 1..4 that a read computed since the last report;
+        cleared."""
+        out, self._unreported = self._unreported, ({}, MacCounter())
+        return out
+
+    def _take_pending(self) -> tuple[np.ndarray, np.ndarray]:
+        pending, self._pending = self._pending, None
+        return pending
+
+    def _start_stages(self, stats: UpdateStats) -> None:
+        """Stages 1..4 of what is pending on the worker thread, with their own rows and MACs,
+        which join ``stats`` (the update's) when waited for."""
+        pending, rows, macs = self._take_pending(), {}, MacCounter()
+
+        def work() -> tuple[dict[str, int], MacCounter]:
+            with self._part("stages1_4"):
+                self._compute_levels(pending, rows, macs)
+            return rows, macs
+
+        self._background = (threads.background().submit(work), stats)
+
+    def _wait_stages(self) -> MacCounter:
+        """Wait for the worker's stages 1..4 (pipelined mode); their rows and MACs join their
+        update's stats and ``macs``. Returns those MACs (empty when none was running). The
+        worker's errors raise here."""
+        running, self._background = self._background, None
+        if running is None:
+            return MacCounter()
+        future, stats = running
+        with self._part("stages1_4_wait"):
+            done_rows, done_macs = future.result()
+        for key, n in done_macs.counts.items():
+            self.macs.add(key, n)
+            stats.macs.add(key, n)
+        stats.rows.update(done_rows)
+        return done_macs
 
     @property
     def pending(self) -> bool:
@@ -666,31 +752,48 @@ class IncrementalGNN:
 
         Exact: the pooled stages are recomputed for the union of what every pending update
         touched, against the state of their last computation, which is what one update with all
-        those events would do. Returns the work done (``inserted`` = ``expired`` = 0), or None.
+        those events would do. Returns the work done (``inserted`` = ``expired`` = 0; with what
+        reads computed since the last update), or None. Pipelined mode: waits for the last
+        update's stages 1..4, which complete that update's stats; returns None.
         """
+        self._catch_up()
+        rows, macs = self._take_unreported()
+        return UpdateStats(0, 0, 0, rows, macs) if rows or macs.counts else None
+
+    def wait(self) -> None:
+        """Wait for the worker's stages 1..4 (pipelined mode; a no-op otherwise): afterwards every
+        update's stats are complete and ``macs`` is whole. Lazy pending work stays pending."""
+        self._wait_stages()
+
+    def _catch_up(self) -> None:
+        """Stages 1..4 up to date before a read: the worker waited for (pipelined), what is
+        pending computed (lazy; its rows and MACs wait in ``_unreported``)."""
+        self._wait_stages()
         if self._pending is None:
-            return None
+            return
+        rows, macs = self._unreported
         before = self.macs.copy()
-        rows: dict[str, int] = {}
         with self._part("stages1_4"):
-            self._compute_levels(rows)
-        return UpdateStats(0, 0, 0, rows, self.macs.minus(before))
+            self._compute_levels(self._take_pending(), rows, self.macs)
+        for key, n in self.macs.minus(before).counts.items():
+            macs.add(key, n)
 
     def _part(self, name: str):
         """``self.timer.part(name)``, or a no-op context without a timer."""
         return nullcontext() if self.timer is None else self.timer.part(name)
 
-    def _compute_levels(self, rows: dict[str, int]) -> None:
+    def _compute_levels(
+        self, pending: tuple[np.ndarray, np.ndarray], rows: dict[str, int], macs: MacCounter
+    ) -> None:
         """Stages 1..4 for the voxels touched (and level-1 edge sets changed) since the last
-        computation (``_pending``)."""
-        touched, edge_dst = self._pending
-        self._pending = None
+        computation (``pending``, taken from ``_pending``); MACs counted in ``macs``."""
+        touched, edge_dst = pending
         lvl0 = self.levels[0]
         lvl0.stamp_changed = touched[lvl0.stamp[touched] != lvl0.stamp_before[touched]]
         for li, lvl in enumerate(self.levels):
             name = self.net.stages[li + 1].name
             oc, died, moved, new_alive = self._stage_pooled(
-                li + 1, lvl, touched, edge_dst, rows, name
+                li + 1, lvl, touched, edge_dst, rows, name, macs
             )
             if li + 1 < len(self.levels):
                 touched, edge_dst = self._pool_next(
@@ -1001,6 +1104,7 @@ class IncrementalGNN:
         edge_dst: np.ndarray,
         rows: dict[str, int],
         name: str,
+        macs: MacCounter,
     ):
         """Bring stage ``si`` up to date; returns (out changed, died, moved, newly alive)."""
         st = self.net.stages[si]
@@ -1026,7 +1130,7 @@ class IncrementalGNN:
         ra = ra[alive[ra]]
         hc = np.zeros(0, np.int64)
         if ra.size:
-            h_new = self._conv_pooled(ca, lvl, ra, lvl.xin)  # float32; relu in place
+            h_new = self._conv_pooled(ca, lvl, ra, lvl.xin, macs)  # float32; relu in place
             np.maximum(h_new, 0.0, out=h_new)
             diff = ~was_alive[ra] | _rows_changed(h_new, lvl.h[ra])
             hc = ra[diff]
@@ -1036,8 +1140,8 @@ class IncrementalGNN:
         rb = rb[alive[rb]]
         oc = np.zeros(0, np.int64)
         if rb.size:
-            self.macs.add(f"{name}.skip", rb.size * lvl.xin.shape[1] * st.skip_weight.shape[1])
-            out = self._conv_pooled(cb, lvl, rb, lvl.h)  # float32; relu(S_b(h) + skip) in place
+            macs.add(f"{name}.skip", rb.size * lvl.xin.shape[1] * st.skip_weight.shape[1])
+            out = self._conv_pooled(cb, lvl, rb, lvl.h, macs)  # float32; relu(S_b(h) + skip) in place
             out += _linear_rows(lvl.xin, st.skip_weight, st.skip_bias, rb)
             np.maximum(out, 0.0, out=out)
             diff = ~was_alive[rb] | _rows_changed(out, lvl.out[rb])
@@ -1055,7 +1159,12 @@ class IncrementalGNN:
         return oc, died, moved, t_alive[newly]
 
     def _conv_pooled(
-        self, conv: _Conv, lvl: _PooledLevel, rows_: np.ndarray, feats: np.ndarray
+        self,
+        conv: _Conv,
+        lvl: _PooledLevel,
+        rows_: np.ndarray,
+        feats: np.ndarray,
+        macs: MacCounter,
     ) -> np.ndarray:
         """S(feats) on voxel rows ``rows_`` (sorted) of a pooled level."""
         flag = np.zeros(lvl.m, bool)
@@ -1068,7 +1177,7 @@ class IncrementalGNN:
         np.cumsum(np.bincount(loc[ed], minlength=rows_.size), out=ptr[1:])
         dx = lvl.pos[es, 0] - lvl.pos[ed, 0]
         dy = lvl.pos[es, 1] - lvl.pos[ed, 1]
-        return conv.apply(feats, rows_, es, ptr, dx, dy, self.macs)
+        return conv.apply(feats, rows_, es, ptr, dx, dy, macs)
 
     def _pool_next(self, si: int, lvl: _PooledLevel, nxt: _PooledLevel, oc, died, moved, newly):
         """Pool stage ``si`` (level ``lvl``) into the next level; returns (touched, edge dsts)."""
@@ -1129,7 +1238,9 @@ class IncrementalGNN:
         """Stage ``i``'s nodes in batch order: pixel positions, output features, edges."""
         g = self.graph
         if i > 0:
-            self.flush()
+            self._catch_up()
+        else:
+            self._wait_stages()  # the MAC count is whole after a read
         if i == 0:
             src, dst = g.window_edges()  # dst-major, self edge first, then visit order
             pos = np.stack([g.col("x"), g.col("y")], axis=1)
@@ -1142,9 +1253,10 @@ class IncrementalGNN:
 
     def stage_hidden(self, i: int) -> np.ndarray:
         """h = relu(S_a(xin)) of stage ``i`` in batch order."""
+        self._wait_stages()
         if i == 0:
             return self.graph.col("h").copy()
-        self.flush()
+        self._catch_up()
         lvl = self.levels[i - 1]
         return lvl.h[lvl.alive].copy()
 

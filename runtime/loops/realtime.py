@@ -37,6 +37,15 @@ beside all the updates between the two frames. The maps still become current at 
 boundary, so the results are those of the serial loop, bit for bit; onnxruntime and the numba
 kernels release the GIL. The update's ``latency_ms`` includes any wait for the CNN
 (``frame_wait_ms``).
+
+Pipeline (``pipeline``, default on; `run_clip_async` builds the graph state with it). With more
+than one graph thread, stages 1..4 of an update run on a worker thread beside the next update's
+search and stage 0 (`IncrementalGNN(pipeline=True)`); a head evaluation waits for them, so a
+boundary that reads the graph output (a frame, a head tick with visible tracks) costs what it
+did, and the gain is at the boundaries that do not read (the head at frames only, no tracks).
+Same bits, the same ``macs`` per boundary (an update's stats are complete once its stages 1..4
+are waited for); a boundary's ``latency_ms`` holds its own work on the loop's thread and what it
+waited for of the boundary before.
 """
 
 from __future__ import annotations
@@ -74,6 +83,7 @@ class RealtimeOptions:
     max_window_events: int = 1_000_000
     max_subsample: int = 8
     overlap_frames: bool = True  # the CNN of a frame runs beside the graph update (docstring)
+    pipeline: bool = True  # run_clip_async: stages 1..4 beside the next update (docstring)
 
     def __post_init__(self) -> None:
         if self.micro_batch_us <= 0:
@@ -517,13 +527,14 @@ def run_realtime(
                 ev = ev[: max(room, 0)]
             step = opts.micro_batch_events or max(1, ev.shape[0])
             chunks = [ev[i : i + step] for i in range(0, ev.shape[0], step)] or [ev]
-            inserted = macs_b = 0
+            inserted = 0
+            boundary_stats = []
             for j, chunk in enumerate(chunks):  # by count: each chunk up to its last event's time
                 t_now = b if j == len(chunks) - 1 else int(chunk["t"][-1])
                 stats = gnn.update(chunk, t_now)
                 c["dropped_late"] += stats.dropped_late
                 inserted += stats.inserted
-                macs_b += stats.macs.total()
+                boundary_stats.append(stats)
             c["events_processed"] += inserted
             if frames is not None and fi is not None and fi > last_frame:
                 t_w = clock()
@@ -552,7 +563,7 @@ def run_realtime(
                     "events": inserted,
                     "latency_ms": (t_up1 - t_up0) * 1e3,
                     "lag_ms": max(lag, end_lag) / 1e3,
-                    "macs": macs_b,
+                    "macs": boundary_stats,  # summed below, once every update is complete
                     "subsample": sub,
                     "updates": len(chunks),
                     "frame_wait_ms": frame_wait * 1e3,
@@ -563,6 +574,9 @@ def run_realtime(
     finally:
         if prefetch is not None:
             prefetch.close()
+    gnn.wait()  # pipelined: the last update's stages 1..4 complete its stats
+    for u in res.updates:
+        u["macs"] = sum(st.macs.total() for st in u["macs"])
     res.wall_s = clock() - wall_start
     res.macs = gnn.macs.total() - macs0
     return res
@@ -645,7 +659,7 @@ def run_clip_async(
     before the first event (or the first frame) and ends at the last event or frame.
     """
     net = backend.gnn
-    gnn = gnn or IncrementalGNN(net, cfg.graph.window_us, frame_policy)
+    gnn = gnn or IncrementalGNN(net, cfg.graph.window_us, frame_policy, pipeline=opts.pipeline)
     ev = clip.events
     t0, t1 = stream_span(ev["t"], clip.frame_times_us)
     source = ArraySource(ev, t0, t1)
