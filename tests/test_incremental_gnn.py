@@ -236,6 +236,16 @@ def test_macs_of_a_full_pass_equal_the_batch_count(net, rng):
     assert one.macs.counts["conv1.conv_a.root"] == ci * co
 
 
+def _spy(part, seen: list[str]):
+    """``part`` (a StageTimer's) that also records the names it is entered with in ``seen``."""
+
+    def spy(name):
+        seen.append(name)
+        return part(name)
+
+    return spy
+
+
 def test_stage_timer_sees_every_part_and_changes_nothing(net, rng):
     """The runtime's own per-part timer (what `eventad bench async` reads): every part of
     UPDATE_PARTS is entered and timed (lazy flushes count as stages1_4; the wait for the
@@ -253,13 +263,7 @@ def test_stage_timer_sees_every_part_and_changes_nothing(net, rng):
     entered: dict[int, list[str]] = {id(timed): [], id(piped): []}
     for inc in (timed, piped):
         inc.timer = StageTimer(UPDATE_PARTS)
-        original = inc.timer.part
-
-        def spy(name, seen=entered[id(inc)], original=original):
-            seen.append(name)
-            return original(name)
-
-        inc.timer.part = spy
+        inc.timer.part = _spy(inc.timer.part, entered[id(inc)])
     with threads.use_threads(2) as n:
         for inc in (plain, timed, piped):
             inc.set_frame(maps)

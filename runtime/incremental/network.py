@@ -1141,7 +1141,9 @@ class IncrementalGNN:
         oc = np.zeros(0, np.int64)
         if rb.size:
             macs.add(f"{name}.skip", rb.size * lvl.xin.shape[1] * st.skip_weight.shape[1])
-            out = self._conv_pooled(cb, lvl, rb, lvl.h, macs)  # float32; relu(S_b(h) + skip) in place
+            out = self._conv_pooled(
+                cb, lvl, rb, lvl.h, macs
+            )  # float32; relu(S_b(h) + skip) in place
             out += _linear_rows(lvl.xin, st.skip_weight, st.skip_bias, rb)
             np.maximum(out, 0.0, out=out)
             diff = ~was_alive[rb] | _rows_changed(out, lvl.out[rb])
