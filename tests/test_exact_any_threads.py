@@ -249,6 +249,82 @@ def test_pipelined_state_same_bits_any_threads(net, parallel_always, monkeypatch
         assert (seen["running"] >= len(ref) // 2) if in_effect > 1 else seen["running"] == 0
 
 
+def _levels_digest(gnn) -> str:
+    """SHA-256 of every pooled level's dense state (alive, positions, stamps, inputs, features)."""
+    h = hashlib.sha256()
+    for lvl in gnn.levels:
+        for a in (lvl.alive, lvl.pos, lvl.stamp, lvl.count, lvl.x, lvl.xin, lvl.h, lvl.out):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_pipelined_worker_as_late_as_it_can_same_bits(net, monkeypatch):
+    """The worker held back until the next update waits for it, so it reads the event rows
+    after that update's search, row insertion and stage 0 (whose new outputs of old rows are held
+    back until the worker is done). The pooled levels it leaves are the eager state after its
+    update, every update, and so is the final state. The store is sized to compact (move rows
+    without growing) during the run; the runtime waits for the worker before a move, a guard:
+    `RowStore.reserve` leaves the rows it moves from in place (it keeps half the buffer free),
+    so a worker reading them would still read the right values."""
+    import threading
+
+    from eventad.runtime.incremental import network
+
+    rng = np.random.default_rng(8)
+    ev = random_events(rng, 16_000, 320, 240, duration_us=160_000, clustered=True)
+    t = ev["t"]
+    steps = list(range(int(t[0]) + 5_000, int(t[-1]) + 5_001, 5_000))
+    maps = _maps(net, rng)
+
+    def run(pipeline: bool, after_update) -> IncrementalGNN:
+        gnn = IncrementalGNN(net, 20_000, capacity=8192, pipeline=pipeline)
+        gnn.set_frame(maps)
+        for t_end in steps:
+            lo, hi = np.searchsorted(t, [t_end - 5_000, t_end], side="right")
+            gnn.update(ev[lo:hi], t_end)
+            after_update(gnn)
+        gnn.wait()
+        return gnn
+
+    eager_levels: list[str] = []
+    with at_threads(1):
+        ref = run(False, lambda g: eager_levels.append(_levels_digest(g)))
+    waited = threading.Event()
+    wait_stages = network.IncrementalGNN._wait_stages
+    features = network.IncrementalGNN._pool1_features
+    held: list[bool] = []
+    joined: list[str] = []
+    moves: list[int] = []
+
+    def wait_then_join(self):
+        running = self._background is not None
+        if running:  # what the worker waits for: a wait for it
+            moves.append(self.graph.store.base)
+            waited.set()
+        out = wait_stages(self)
+        if running:
+            joined.append(_levels_digest(self))
+        return out
+
+    def late_features(self, work):
+        if threading.current_thread() is not threading.main_thread():
+            held.append(waited.wait(timeout=30))
+            waited.clear()
+        return features(self, work)
+
+    monkeypatch.setattr(network.IncrementalGNN, "_wait_stages", wait_then_join)
+    monkeypatch.setattr(network.IncrementalGNN, "_pool1_features", late_features)
+    with at_threads(2) as n:
+        if n < 2:
+            pytest.skip("numba allows one thread here: nothing runs on the worker")
+        got = run(True, lambda g: None)
+    assert len(held) == len(steps) and all(held)  # every update's worker waited
+    assert len(set(moves)) >= 3  # the store moved its rows while a worker was running
+    assert joined == eager_levels
+    np.testing.assert_array_equal(got.graph.col("out"), ref.graph.col("out"))
+    assert _levels_digest(got) == _levels_digest(ref)
+
+
 def test_pipelined_worker_errors_raise_at_the_next_call(net, monkeypatch):
     """An error in the worker's stages 1..4 is raised by the next call that waits for them, and
     pipelined and lazy modes exclude each other."""

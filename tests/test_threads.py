@@ -428,3 +428,37 @@ def test_run_each_runs_every_item_once_on_up_to_n_threads():
 
     with pytest.raises(ValueError, match="item 3"):
         threads.run_each(boom, 6, 2)
+
+
+@pytest.mark.parametrize("count", [None, 1, 2])
+def test_run_beside_holds_one_core_while_it_runs(count):
+    """While `run_beside` work runs, its kernels get one thread and every other thread's one
+    fewer (at least one); after it the count is back, set or unset; its errors reach the future."""
+    import threading
+
+    go = threading.Event()
+
+    def work() -> tuple[int, int]:
+        go.wait(timeout=30)
+        return threads.apply(), numba.get_num_threads()
+
+    saved = threads._THREADS
+    try:
+        threads._THREADS = count
+        base = threads.apply()
+        future = threads.run_beside(work)
+        during = threads.apply()
+        go.set()
+        assert future.result(timeout=30) == (1, 1)
+        assert during == max(1, base - 1)
+        assert threads.apply() == base and numba.get_num_threads() == base
+    finally:
+        threads._THREADS = saved
+        threads.apply()
+
+    def boom() -> None:
+        raise ValueError("beside")
+
+    with pytest.raises(ValueError, match="beside"):
+        threads.run_beside(boom).result(timeout=30)
+    assert threads._RUNNING_BESIDE[0] == 0

@@ -161,7 +161,9 @@ def throughput(
     if "stages1_4" in stage_ms:
         stage_ms["stages1_4"] -= sum(v for k, v in spline.items() if k != first)
     stage_ms.update({f"{k}.spline": v for k, v in spline.items()})
-    beside = {"stages1_4"} | {f"{k}.spline" for k in spline if k != first} if pipeline else set()
+    beside = (
+        set(BESIDE_PARTS) | {f"{k}.spline" for k in spline if k != first} if pipeline else set()
+    )
     stage_ms["other"] = 1e3 * wall / ups - sum(v for k, v in stage_ms.items() if k not in beside)
     stage_ms["total"] = 1e3 * wall / ups
     macs = gnn.macs.minus(mac0)
@@ -209,6 +211,9 @@ def _digest(gnn) -> str:
     return h.hexdigest()
 
 
+#: parts of a pipelined update that run on the worker thread, beside the next update (with the
+#: pooled stages' spline kernels)
+BESIDE_PARTS = ("pool1_features", "stages1_4")
 #: `thread_scaling`'s key of the pipelined run at every core
 PIPELINED = "pipelined"
 PREDICT_CORES = (4, 8, 12)  # Amdahl predictions: 12 = AGX Orin's Cortex-A78AE cores
@@ -265,12 +270,25 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
             p_host += a / t1 * ph
     par = [k for k in parts if k in PARALLEL_PARTS or k.endswith(".spline")]
     p_struct = sum(serial[k] for k in par) / t1 if t1 > 0 else 0.0
+    # pipelined: two serial lanes (the update's thread, the worker's BESIDE_PARTS) beside the
+    # parts that split; with unlimited cores an update takes the longer lane
+    lanes = {
+        "main_serial_ms": sum(serial[k] for k in parts if k not in par and k not in BESIDE_PARTS),
+        "worker_serial_ms": sum(serial[k] for k in parts if k in BESIDE_PARTS),
+        "parallel_ms": sum(serial[k] for k in par),
+    }
+    p_pipe = 1.0 - max(lanes["main_serial_ms"], lanes["worker_serial_ms"]) / t1 if t1 > 0 else 0.0
     return {
         "threads": n,
         "stages": stages,
         "parallel_parts": par,
         "parallel_fraction_structural": p_struct,
         "predicted_speedup_structural": {str(c): amdahl(p_struct, c) for c in PREDICT_CORES},
+        "pipelined_lanes": lanes,
+        "parallel_fraction_structural_pipelined": p_pipe,
+        "predicted_speedup_structural_pipelined": {
+            str(c): amdahl(p_pipe, c) for c in PREDICT_CORES
+        },
         "serial_ms": serial.get("total", 0.0),
         "parallel_ms": parallel.get("total", 0.0),
         "parallel_fraction": p_fit,
@@ -318,15 +336,23 @@ def thread_scaling(
         runs[k] = med
     digests = {r["output_digest"] for rs in all_runs.values() for r in rs}
     pipelined = runs.pop(PIPELINED, None)
+    model: dict = {"threads_measured": threads, "repeats": max(1, int(repeats))}
+    host = parallel_probe.host_parallel_speedup(n_max) if n_max > 1 else 1.0
     if pipelined is not None:
+        speedup = _speedup(pipelined, runs["1"])
         pipelined = {
             "threads": n_max,
             "events_per_s": pipelined["events_per_s"],
-            "speedup_vs_1_thread": _speedup(pipelined, runs["1"]),
+            "speedup_vs_1_thread": speedup,
             "speedup_vs_eager": _speedup(pipelined, runs[str(n_max)]),
+            # Amdahl's p through (1 thread, pipelined at n) and with the host's speedup as n
+            "parallel_fraction": fit_fraction(1.0, 1.0 / speedup, n_max) if speedup else 0.0,
+            "host_parallel_speedup": host,
+            "parallel_fraction_host_normalised": (
+                fit_fraction(1.0, 1.0 / speedup, host) if speedup and host > 1.05 else 0.0
+            ),
             "run": pipelined,
         }
-    model: dict = {"threads_measured": threads, "repeats": max(1, int(repeats))}
     if n_max > 1:
         t1 = runs["1"]["wall_s"] / max(runs["1"]["events"], 1)
         tn = runs[str(n_max)]["wall_s"] / max(runs[str(n_max)]["events"], 1)
@@ -342,7 +368,7 @@ def thread_scaling(
             runs["1"]["stage_ms"],
             runs[str(n_max)]["stage_ms"],
             n_max,
-            parallel_probe.host_parallel_speedup(n_max),
+            host,
         )
     return {
         "threads": threads,

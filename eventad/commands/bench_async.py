@@ -12,7 +12,10 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   ``identical_across_threads``: the outputs' SHA-256 agree in every run, the pipelined runs
   included); ``events_per_s_pipelined`` {"50ms", "5ms"}: every core with stages 1..4 of each
   update beside the next one (``IncrementalGNN(pipeline=True)``), in the same alternation, and
-  its speedups over 1 thread and over the eager run at every core;
+  its speedups over 1 thread and over the eager run at every core, Amdahl's p through it (and
+  host-normalised); ``stages.parallel_fraction_structural_pipelined``: 1 - (the longer serial
+  lane: the update's own thread or the worker's pool-1 features and stages 1..4) / the 1-thread
+  time, with its predictions (``pipelined_lanes`` holds the lanes' 1-thread ms);
   ``scaling_model`` / ``scaling_model_5ms``: Amdahl's law fitted to the totals
   (``parallel_fraction``, ``predicted_speedup`` at 4, 8, 12 cores) and, under ``stages``, per
   part of an update its serial (1 thread) and parallel ms, speedup and share p, the update's p
@@ -190,11 +193,19 @@ def format_human(r: dict) -> str:
                 lines.append(f"        {label} by threads: " + _scaling_line(bt, model))
             pipe = (c.get("events_per_s_pipelined") or {}).get(label.strip().replace(" ", ""))
             if pipe:
+                st = model.get("stages", {})
                 lines.append(
-                    f"        {label} pipelined ({pipe['threads']} threads, stages 1..4 beside "
-                    f"the next update): {pipe['events_per_s']:.0f} ev/s, "
+                    f"        {label} pipelined ({pipe['threads']} threads, pool-1 features and "
+                    f"stages 1..4 beside the next update): {pipe['events_per_s']:.0f} ev/s, "
                     f"{pipe['speedup_vs_1_thread']:.2f}x 1 thread, "
-                    f"{pipe['speedup_vs_eager']:.2f}x eager"
+                    f"{pipe['speedup_vs_eager']:.2f}x eager; Amdahl p "
+                    f"{pipe['parallel_fraction']:.2f}, normalised "
+                    f"{pipe['parallel_fraction_host_normalised']:.2f}; structural p "
+                    f"{st.get('parallel_fraction_structural_pipelined', 0.0):.2f} -> "
+                    + ", ".join(
+                        f"{k} cores {v:.2f}x"
+                        for k, v in st.get("predicted_speedup_structural_pipelined", {}).items()
+                    )
                 )
             st = model.get("stages")
             if st and label == "50 ms":

@@ -23,10 +23,13 @@ import itertools
 import os
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import TypeVar
 
 import numba
+
+T = TypeVar("T")
 
 # numba's OpenMP workers spin-wait between parallel regions by default; on a host whose cores
 # other jobs share, the spinning worker takes the cycles of the serial work in between (`eventad
@@ -44,6 +47,8 @@ _LISTENERS: list[Callable[[int | None], None]] = []
 _POOL: ThreadPoolExecutor | None = None  # worker threads of `run_each` (made at first use)
 _POOL_WORKERS = [0]  # its worker count
 _BACKGROUND: ThreadPoolExecutor | None = None  # the one worker of `background` (first use)
+_RUNNING_BESIDE = [0]  # background work items running now: each holds one core (`apply`)
+_LOCAL = threading.local()  # .background: this thread is the background worker
 
 
 def _set_blas_threads(n: int | None) -> None:
@@ -113,10 +118,26 @@ def apply() -> int:
 
     Until `graph_threads` is first called, the calling thread's own numba count is left as it
     is (numba's default: all cores; or what ``numba.set_num_threads`` set in this thread).
+    While `run_beside` work runs it holds one core: its own kernels run on one thread and every
+    other thread's on one fewer (at least one), so the two lanes do not share a core; the
+    count is back when it ends.
     """
-    n = _THREADS
-    if n is None:
-        return numba.get_num_threads()
+    beside = _RUNNING_BESIDE[0]
+    if getattr(_LOCAL, "background", False):
+        n = 1
+    else:
+        n = _THREADS
+        own = getattr(_LOCAL, "own_count", None)  # this thread's count while it was reduced
+        if n is None:
+            if not beside:
+                if own is not None:  # a reduction ended: this thread's own count is back
+                    numba.set_num_threads(own)
+                    _LOCAL.own_count = None
+                return numba.get_num_threads()
+            if own is None:
+                _LOCAL.own_count = own = numba.get_num_threads()
+            n = own
+        n = max(1, n - beside)
     if numba.get_num_threads() != n:
         numba.set_num_threads(n)
     return n
@@ -173,12 +194,35 @@ def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> N
         f.result()
 
 
-def background() -> ThreadPoolExecutor:
-    """The process's one background worker thread (made at first use): work submitted to it
-    runs in submission order beside the caller (the pipelined asynchronous runtime's stages
-    1..4, runtime/incremental/network.py). Its graph kernels use the process-wide count."""
+def _mark_background() -> None:
+    _LOCAL.background = True
+
+
+def run_beside(work: Callable[[], T]) -> Future[T]:
+    """``work()`` on the process's one background worker thread (made at first use), in
+    submission order, beside the caller (the pipelined asynchronous runtime's pool-1 features
+    and stages 1..4, runtime/incremental/network.py). While it runs it holds one core (`apply`):
+    its kernels use one thread, the other threads' kernels one fewer. Its result or error comes
+    from the returned future."""
     global _BACKGROUND
     with _LOCK:
         if _BACKGROUND is None:
-            _BACKGROUND = ThreadPoolExecutor(1, thread_name_prefix="graph-stages")
-        return _BACKGROUND
+            _BACKGROUND = ThreadPoolExecutor(
+                1, thread_name_prefix="graph-beside", initializer=_mark_background
+            )
+        pool = _BACKGROUND
+        _RUNNING_BESIDE[0] += 1
+
+    def held() -> T:
+        try:
+            return work()
+        finally:
+            with _LOCK:
+                _RUNNING_BESIDE[0] -= 1
+
+    try:
+        return pool.submit(held)
+    except BaseException:
+        with _LOCK:
+            _RUNNING_BESIDE[0] -= 1
+        raise

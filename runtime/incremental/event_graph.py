@@ -196,6 +196,11 @@ class IncrementalEventGraph:
         return ev
 
     # ------------------------------------------------------------------ update
+    def moves_rows(self, n_new: int) -> bool:
+        """Whether inserting ``n_new`` more events moves the stored rows (`RowStore.reserve`:
+        compaction or growth) or may: then array views and store rows taken before change."""
+        return self.hi + int(n_new) - self.store.base > self.store.capacity
+
     def update(self, events: np.ndarray, t_now: int | None = None) -> GraphDelta:
         """Expire events with ``t <= t_now - window_us``, then insert ``events`` (time-sorted).
 

@@ -42,16 +42,20 @@ what the pending updates changed, against the snapshot taken at the first of the
 rows are computed from scratch, so every read equals the eager runtime bit for bit.
 
 Pipelined mode (``pipeline=True``, eager only): when the graph kernels have more than one
-thread, stages 1..4 of an update run on a worker thread (runtime/core/threads.py
-``background``) and ``update`` returns at once; the next update's neighbour search, image
-sampling and stage 0 run beside them, and it waits for them before pool 1 (which writes what they
-read). Every read (``stage``, ``stage_hidden``, ``output``, ``flush``, ``set_frame``) waits first.
-The two lanes share no state (stage 0 reads and writes the event rows, stages 1..4 the pooled
-levels, each with its own MAC counter), so the bits are those of the eager runtime. What it
-changes is the accounting: an update's ``UpdateStats`` hold stage 0 and pool 1 of that update and
-its stages 1..4 once they are waited for (by the next update, a read, ``flush``), so read an
-update's stats after that. In lazy mode, stages 1..4 that a read computes are reported by the
-next ``update`` or ``flush``; in every mode the reports add up to ``macs``.
+thread, pool 1's second half (the pooled features and positions of the touched voxels) and
+stages 1..4 of an update run on a worker thread (runtime/core/threads.py ``run_beside``: it
+holds one core while it runs) and ``update`` returns after pool 1's structure (level-1 edges,
+member counts). The next update's search, row insertion and stage 0 run beside the worker, and
+it waits for it before its own pool 1 (which writes what the worker reads). What the worker
+reads of the event rows does not change under it: rows are only appended (beside the rows it
+reads), stage 0's new outputs of old rows are held back until it is done, and an update whose
+store would move rows waits for it first. Every read (``stage``, ``stage_hidden``, ``output``,
+``flush``, ``set_frame``) waits first. So the bits are those of the eager runtime
+(tests/test_exact_any_threads.py, with the worker held back as long as it can be). An update's
+``UpdateStats`` hold its stage 0 and pool 1 at once and its stages 1..4 once they are waited
+for (by the next update, a read, ``flush``, ``wait``), so read them after that. In lazy mode,
+stages 1..4 that a read computes are reported by the next ``update`` or ``flush``; in every
+mode the reports add up to ``macs``.
 
 Bookkeeping (CSR construction, voxel-pair counts, max pooling, members by voxel) runs in the
 numba kernels of runtime/incremental/update_kernels.py.
@@ -379,6 +383,33 @@ class _PooledLevel:
         return np.flatnonzero(hit)
 
 
+@dataclass
+class _Pool1Work:
+    """What pool 1's second half (`IncrementalGNN._pool1_features`) reads of one update: the
+    voxels touched, the level's alive flags before it, the seq ranges expired [e0, e1),
+    inserted [n0, n1) and moved to t voxel 0 [mv0, mv1), the expired events' voxels and the
+    moved events' old ones, the stage-0 rows whose output changed (and the old outputs of the
+    old ones), the live range [lo, hi), the store's base and its columns, all as of the update."""
+
+    touched: np.ndarray
+    alive_before: np.ndarray
+    e0: int
+    e1: int
+    n0: int
+    n1: int
+    mv0: int
+    mv1: int
+    exp_v: np.ndarray
+    mv_old: np.ndarray
+    changed0: np.ndarray
+    old_changed: np.ndarray
+    old_z: np.ndarray
+    lo: int
+    hi: int
+    base: int
+    cols: dict[str, np.ndarray]
+
+
 def _voxel(pos_norm: np.ndarray, vt: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """DAGr voxel id (runtime/graph/voxel_pooling.py ``grid_ids``) of float32 (x/W, y/H) [N, 2] in t voxel vt.
 
@@ -452,10 +483,19 @@ def _rows_changed(new: np.ndarray, old: np.ndarray) -> np.ndarray:
 
 
 #: the parts of an update an `IncrementalGNN.timer` sees: neighbour search and expiry, image
-#: sampling and voxel ids of the new events, conv1 (CSR, skip, ReLU, its kernels), pool 1
-#: (members, pooled inputs, level-1 edges), layers 2..5 with pooling 2..4 (also in flush; on the
-#: worker thread in pipelined mode, beside the next update), and the wait for them (pipelined)
-UPDATE_PARTS = ("graph_build", "insert_rows", "stage0", "pool1", "stages1_4", "stages1_4_wait")
+#: sampling and voxel ids of the new events, conv1 (CSR, skip, ReLU, its kernels), pool 1's
+#: structure (level-1 edges, member counts) and its features (pooled inputs and positions),
+#: layers 2..5 with pooling 2..4 (also in flush), and the wait for the worker (pipelined mode:
+#: pool 1's features and layers 2..5 run on it, beside the next update)
+UPDATE_PARTS = (
+    "graph_build",
+    "insert_rows",
+    "stage0",
+    "pool1",
+    "pool1_features",
+    "stages1_4",
+    "stages1_4_wait",
+)
 
 
 class IncrementalGNN:
@@ -521,6 +561,8 @@ class IncrementalGNN:
         # stats (completed when they are waited for); lazy stages 1..4 computed by reads and
         # not reported yet
         self._background: tuple[Future, UpdateStats] | None = None
+        # stage 0's outputs of old rows (rows, values) computed while the worker runs
+        self._deferred_out: tuple[np.ndarray, np.ndarray] | None = None
         self._unreported: tuple[dict[str, int], MacCounter] = ({}, MacCounter())
         self.window_us = int(window_us)
         self.frame_policy = frame_policy
@@ -661,8 +703,10 @@ class IncrementalGNN:
         edges) are brought up to date; stages 1..4 wait for the next read (``flush``).
         Pipelined mode: stages 1..4 run on the worker; the returned stats get their rows and
         MACs when they are waited for (by the next update, a read or ``flush``)."""
-        before = self.macs.copy()
         g = self.graph
+        if self._background is not None and g.moves_rows(int(events.shape[0])):
+            self._wait_stages()  # the worker reads the rows the store is about to move
+        before = self.macs.copy()
         with self._part("graph_build"):
             delta = g.update(events, t_now)
         e0, e1 = delta.expired
@@ -673,12 +717,13 @@ class IncrementalGNN:
         re_seq, re_old = delta.researched, delta.old_nbr
         with self._part("stage0"):
             changed0, old_z0, lost = self._stage0(e0, e1, n0, n1, re_seq, rows)
-        # the previous update's stages 1..4 (pipelined): their MACs join `macs`, not this update's
+        # the previous update's pool 1 features and stages 1..4 (pipelined): their MACs join
+        # `macs`, not this update's; then stage 0's new outputs of old rows, which they read
         earlier = self._wait_stages()
         background = False
         if self.levels:
             with self._part("pool1"):
-                touched, edge_dst = self._pool1(
+                touched, edge_dst, work = self._pool1(
                     e0, e1, n0, n1, changed0, old_z0, lost, re_seq, re_old
                 )
             if self._pending is None:
@@ -689,9 +734,13 @@ class IncrementalGNN:
                     _union(self._pending[1], edge_dst),
                 )
             background = self.pipeline and threads.apply() > 1
-            if not background and not self.lazy:
-                with self._part("stages1_4"):
-                    self._compute_levels(self._take_pending(), rows, self.macs)
+            if not background:
+                if work is not None:
+                    with self._part("pool1_features"):
+                        self._pool1_features(work)
+                if not self.lazy:
+                    with self._part("stages1_4"):
+                        self._compute_levels(self._take_pending(), rows, self.macs)
         self._drop_old_frames()  # before the worker reads the frames
         macs = self.macs.minus(before).minus(earlier)
         # lazy mode: stages 1..4 that a read computed since the last report (already in `before`)
@@ -701,8 +750,15 @@ class IncrementalGNN:
             macs.add(key, n)
         stats = UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, read_rows, macs)
         if background:
-            self._start_stages(stats)
+            self._start_stages(stats, work)
         return stats
+
+    def _write_deferred(self) -> None:
+        """Stage 0's new outputs of old rows, held back while the worker read the old ones."""
+        if self._deferred_out is not None:
+            rows, values = self._deferred_out
+            self._deferred_out = None
+            self.graph.store.cols["out"][rows] = values
 
     def _take_unreported(self) -> tuple[dict[str, int], MacCounter]:
         """Rows and MACs of lazy stages 1..4 that a read computed since the last report;
@@ -714,17 +770,21 @@ class IncrementalGNN:
         pending, self._pending = self._pending, None
         return pending
 
-    def _start_stages(self, stats: UpdateStats) -> None:
-        """Stages 1..4 of what is pending on the worker thread, with their own rows and MACs,
-        which join ``stats`` (the update's) when waited for."""
+    def _start_stages(self, stats: UpdateStats, pool1: _Pool1Work | None) -> None:
+        """Pool 1's features (``pool1``) and stages 1..4 of what is pending on the worker
+        thread, with their own rows and MACs, which join ``stats`` (the update's) when waited
+        for."""
         pending, rows, macs = self._take_pending(), {}, MacCounter()
 
         def work() -> tuple[dict[str, int], MacCounter]:
+            if pool1 is not None:
+                with self._part("pool1_features"):
+                    self._pool1_features(pool1)
             with self._part("stages1_4"):
                 self._compute_levels(pending, rows, macs)
             return rows, macs
 
-        self._background = (threads.background().submit(work), stats)
+        self._background = (threads.run_beside(work), stats)
 
     def _wait_stages(self) -> MacCounter:
         """Wait for the worker's stages 1..4 (pipelined mode); their rows and MACs join their
@@ -740,6 +800,7 @@ class IncrementalGNN:
             self.macs.add(key, n)
             stats.macs.add(key, n)
         stats.rows.update(done_rows)
+        self._write_deferred()
         return done_macs
 
     @property
@@ -892,7 +953,10 @@ class IncrementalGNN:
             if self.levels
             else np.zeros((0, 0), np.float32)
         )
-        cols["out"][old_b] = out[:nb_old]
+        if self._background is not None:  # the worker reads the old rows' outputs: later
+            self._deferred_out = (old_b, out[:nb_old])
+        else:
+            cols["out"][old_b] = out[:nb_old]
         cols["out"][new_rows] = out[nb_old:]
         return changed, (old_changed, old_z), lost
 
@@ -922,7 +986,9 @@ class IncrementalGNN:
         return g.lo + int(np.searchsorted(g.col("t", g.lo, n0), t_old, side="left")), n0
 
     def _pool1(self, e0, e1, n0, n1, changed0, old, lost, re_seq, re_old):
-        """Members, positions, pooled features and edges of stage 1 after the stage-0 update.
+        """The structure of stage 1 after the stage-0 update: voxel-pair edges, member counts,
+        the moved events' voxels; returns (voxels touched, level-1 edge destinations changed,
+        the second half's work or None: `_pool1_features`, pooled features and positions).
 
         ``re_seq`` / ``re_old``: events searched again after expiry and their lists before
         (GraphDelta): their old level-0 edges are removed, their new ones added. The level's
@@ -933,7 +999,6 @@ class IncrementalGNN:
         b = g.store.base
         lvl = self.levels[0]
         m = lvl.m
-        st0 = self.net.stages[0]
         old_changed, old_z = old
         vox = cols["vox"]
         nbr_all = cols["nbr"]
@@ -1020,8 +1085,27 @@ class IncrementalGNN:
         touched = _union_ids(m, exp_v, new_v, ch_v, mv_old, mv_new)
         if self._pending is None:
             lvl.snapshot()
-        if touched.size == 0:
-            return touched, edge_dst
+        work = None
+        if touched.size:
+            work = _Pool1Work(
+                touched, alive_before, e0, e1, n0, n1, mv0, mv1, exp_v.copy(), mv_old,
+                changed0, old_changed, old_z, g.lo, g.hi, b, dict(cols),
+            )  # fmt: skip
+        return touched, edge_dst, work
+
+    def _pool1_features(self, w: _Pool1Work) -> None:
+        """Pooled features (max or mean, stamps) and positions of the voxels ``w.touched``,
+        from the event rows as they were at the update (``w``): the second half of pool 1,
+        beside the next update in pipelined mode (module docstring)."""
+        lvl = self.levels[0]
+        m = lvl.m
+        st0 = self.net.stages[0]
+        touched, alive_before, b, cols = w.touched, w.alive_before, w.base, w.cols
+        e0, e1, n0, n1, mv0, mv1 = w.e0, w.e1, w.n0, w.n1, w.mv0, w.mv1
+        exp_v, mv_old, changed0 = w.exp_v, w.mv_old, w.changed0
+        old_changed, old_z = w.old_changed, w.old_z
+        vox = cols["vox"]
+        vox_live = vox[w.lo - b : w.hi - b]
         alive_t = lvl.count[touched] > 0
         # --- pooled features of touched voxels
         reduce = st0.pool_reduce
@@ -1047,7 +1131,7 @@ class IncrementalGNN:
         if incr.size:
             # max(old, new values of joining or changed members)
             grow = _union_ids(
-                n1 - g.lo, changed0 - g.lo, offset=g.lo, ranges=((n0, n1), (mv0, mv1))
+                n1 - w.lo, changed0 - w.lo, offset=w.lo, ranges=((n0, n1), (mv0, mv1))
             )
             gv = vox[grow - b]
             flag = np.zeros(m, bool)
@@ -1062,10 +1146,10 @@ class IncrementalGNN:
         fv = np.flatnonzero(full)
         if fv.size and reduce == "max":  # the live events read in seq order
             _ik.stream_max_flagged(
-                g.col("vox"), full, g.lo - b, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp
+                vox_live, full, w.lo - b, out_cur, img_cur, stamp_cur, lvl.x, lvl.stamp
             )
         elif fv.size:  # float32 sequential mean in batch (seq) order, as the batch pooling
-            members, mv, starts = self._members0(full)
+            members, mv, starts = self._members0(full, w)
             z = np.concatenate([out_cur[members], img_cur[members]], axis=1)
             cnt = np.diff(np.append(starts, mv.size))
             red = scatter_mean_f32(z, np.repeat(np.arange(starts.size), cnt), cnt)
@@ -1075,7 +1159,7 @@ class IncrementalGNN:
         if alive_v.size:  # float32 mean of the members' (x/W, y/H), floored onto the pixel grid
             flag = np.zeros(m, bool)
             flag[alive_v] = True
-            members, mv, starts = self._members0(flag)
+            members, mv, starts = self._members0(flag, w)
             cnt = np.diff(np.append(starts, mv.size))
             pn = normalised_positions(
                 cols["x"][members], cols["y"][members], self.width, self.height
@@ -1085,15 +1169,14 @@ class IncrementalGNN:
         dead_v = touched[~alive_t]
         lvl.x[dead_v] = 0.0
         lvl.stamp[dead_v] = NO_FRAME
-        return touched, edge_dst
 
-    def _members0(self, flag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Live events in the stage-1 voxels flagged in ``flag`` [m]: (store rows sorted by voxel,
-        then seq; their voxels; start of each voxel's run)."""
-        g = self.graph
-        b = g.store.base
-        members, mv, starts = _ik.members_by_voxel(g.col("vox"), flag, flag.shape[0])
-        return members + (g.lo - b), mv, starts
+    @staticmethod
+    def _members0(flag: np.ndarray, w: _Pool1Work) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Events live at the update ``w`` in the stage-1 voxels flagged in ``flag`` [m]: (store
+        rows sorted by voxel, then seq; their voxels; start of each voxel's run)."""
+        vox_live = w.cols["vox"][w.lo - w.base : w.hi - w.base]
+        members, mv, starts = _ik.members_by_voxel(vox_live, flag, flag.shape[0])
+        return members + (w.lo - w.base), mv, starts
 
     # ------------------------------------------------------------------ stages 1..4
     def _stage_pooled(
