@@ -42,3 +42,27 @@ def test_thread_scaling_identical(stream):
     if len(out["threads"]) > 1:
         assert 0.0 <= out["model"]["parallel_fraction"] <= 1.0
         assert 1.0 <= out["model"]["speedup_12_cores"] <= 12.0
+        pipe = out["pipelined"]
+        assert pipe["run"]["pipeline"] and pipe["run"]["output_digest"] in digests
+        assert pipe["run"]["macs"] == out["runs"]["1"]["macs"]  # the same work, every MAC once
+        assert 0.0 <= pipe["parallel_fraction"] <= 1.0
+        for busy in pipe["cores_busy"].values():  # CPU seconds / wall seconds: 0 < x <= cores
+            assert 0.0 < busy <= max(out["threads"]) + 0.5
+        st = out["model"]["stages"]
+        lanes = st["pipelined_lanes"]
+        t1 = sum(v for k, v in out["runs"]["1"]["stage_ms"].items() if k not in ("total", "other"))
+        assert sum(lanes.values()) == pytest.approx(t1, rel=1e-9)  # the lanes cover the update
+        # the pipelined bound is at least the eager one: the worker's lane moves off the update
+        assert st["parallel_fraction_structural_pipelined"] >= st["parallel_fraction_structural"]
+
+
+def test_pipelined_stage_ms_adds_up_without_the_worker(stream):
+    """Pipelined: the worker's parts overlap the update's, so "other" leaves them out and the
+    update's own parts (the wait for the worker included) add up to its time."""
+    net, ev, window = stream
+    r = ba.throughput(net, ev, window, 50_000, 150_000, 100_000, warm_us=100_000, pipeline=True)
+    sm = r["stage_ms"]
+    own = {k: v for k, v in sm.items() if k != "total" and k not in ba.BESIDE_PARTS}
+    own = {k: v for k, v in own.items() if not k.endswith(".spline") or k.startswith("conv1")}
+    assert sum(own.values()) == pytest.approx(sm["total"], rel=1e-9)
+    assert all(v > -1e-3 for v in sm.values()), sm

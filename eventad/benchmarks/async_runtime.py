@@ -110,6 +110,7 @@ def throughput(
     wall time then ends when the last update's stages are done, and their part times
     (``stages1_4`` and the pooled stages' spline kernels) overlap the others: ``stage_ms``
     "other" leaves them out, ``stages1_4_wait`` is what the updates waited for them."""
+    import os
     import time
 
     import numpy as np
@@ -140,10 +141,13 @@ def throughput(
     # exclusive parts of an update, timed by the runtime itself (network.UPDATE_PARTS); the
     # search is taken out of graph_build, the spline kernels out of stage0 / stages1_4 below
     gnn.timer = StageTimer(UPDATE_PARTS)
+    cpu0 = os.times()
     wall = feed_updates(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     t_a = time.perf_counter()
     gnn.wait()  # pipelined: the last update's stages 1..4
     wall += time.perf_counter() - t_a
+    cpu1 = os.times()
+    cpu_s = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
     gnn.timer, parts = None, gnn.timer.seconds
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
@@ -180,6 +184,9 @@ def throughput(
         "events": n,
         "wall_s": wall,
         "events_per_s": n / wall if wall else 0.0,
+        # the process's CPU seconds over the updates' wall seconds: how many cores it kept busy
+        # (OpenMP workers wait passively; a thread waiting for the interpreter lock is idle)
+        "cores_busy": cpu_s / wall if wall else 0.0,
         "latency_ms": {
             "p50": float(np.percentile(lat, 50)),
             "p99": float(np.percentile(lat, 99)),
@@ -345,6 +352,11 @@ def thread_scaling(
             "events_per_s": pipelined["events_per_s"],
             "speedup_vs_1_thread": speedup,
             "speedup_vs_eager": _speedup(pipelined, runs[str(n_max)]),
+            "cores_busy": {
+                "1": runs["1"]["cores_busy"],
+                "eager": runs[str(n_max)]["cores_busy"],
+                "pipelined": pipelined["cores_busy"],
+            },  # fmt: skip
             # Amdahl's p through (1 thread, pipelined at n) and with the host's speedup as n
             "parallel_fraction": fit_fraction(1.0, 1.0 / speedup, n_max) if speedup else 0.0,
             "host_parallel_speedup": host,

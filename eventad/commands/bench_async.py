@@ -12,7 +12,8 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   ``identical_across_threads``: the outputs' SHA-256 agree in every run, the pipelined runs
   included); ``events_per_s_pipelined`` {"50ms", "5ms"}: every core with stages 1..4 of each
   update beside the next one (``IncrementalGNN(pipeline=True)``), in the same alternation, and
-  its speedups over 1 thread and over the eager run at every core, Amdahl's p through it (and
+  its speedups over 1 thread and over the eager run at every core, ``cores_busy`` (process CPU
+  seconds / wall seconds of the 1-thread, eager and pipelined runs), Amdahl's p through it (and
   host-normalised); ``stages.parallel_fraction_structural_pipelined``: 1 - (the longer serial
   lane: the update's own thread or the worker's pool-1 features and stages 1..4) / the 1-thread
   time, with its predictions (``pipelined_lanes`` holds the lanes' 1-thread ms);
@@ -198,7 +199,9 @@ def format_human(r: dict) -> str:
                     f"        {label} pipelined ({pipe['threads']} threads, pool-1 features and "
                     f"stages 1..4 beside the next update): {pipe['events_per_s']:.0f} ev/s, "
                     f"{pipe['speedup_vs_1_thread']:.2f}x 1 thread, "
-                    f"{pipe['speedup_vs_eager']:.2f}x eager; Amdahl p "
+                    f"{pipe['speedup_vs_eager']:.2f}x eager; cores busy "
+                    + " / ".join(f"{v:.2f}" for v in pipe["cores_busy"].values())
+                    + " (1 thread / eager / pipelined); Amdahl p "
                     f"{pipe['parallel_fraction']:.2f}, normalised "
                     f"{pipe['parallel_fraction_host_normalised']:.2f}; structural p "
                     f"{st.get('parallel_fraction_structural_pipelined', 0.0):.2f} -> "

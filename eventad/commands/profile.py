@@ -100,10 +100,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar="P",
         help="graph stage on the cpu: the share of an update that runs in parallel (Amdahl's p; "
-        "default: the profile's cpu_parallel_fraction, else 0.31, measured on the development "
+        "default: the profile's cpu_parallel_fraction, else 0.2, measured on the development "
         "host; measure yours with `eventad bench async --json`: "
-        "scaling_model_5ms.stages.parallel_fraction_structural, or the fit parallel_fraction "
-        "on a host whose cores are free)",
+        "events_per_s_pipelined.5ms.parallel_fraction on a host whose cores are free, or "
+        "scaling_model_5ms.stages.parallel_fraction_structural_pipelined, an upper bound)",
     )
     parser.add_argument(
         "--degree",

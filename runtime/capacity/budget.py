@@ -58,18 +58,19 @@ DEFAULT_EFFICIENCY = {
 #: graph stage on a chip's CPU cores without a ``cpu_gather_efficiency`` entry (assumption)
 DEFAULT_CPU_GATHER_EFFICIENCY = 0.05
 #: share p of one async graph update that runs in parallel, for a profile without a
-#: ``cpu_parallel_fraction`` entry: ``eventad bench async``'s structural fraction at the
-#: budget's 5 ms micro-batches (``scaling_model_5ms.stages.parallel_fraction_structural``: the
-#: 1-thread share of an update in the parts split over the threads, the lower of tiny and
-#: paper), measured on the development host (docs/budget.md "Engines")
-DEFAULT_CPU_PARALLEL_FRACTION = 0.31
+#: ``cpu_parallel_fraction`` entry: Amdahl's p fitted to the asynchronous runtime as it runs
+#: (pipelined, every core) against one thread at the budget's 5 ms micro-batches, ``eventad
+#: bench async``'s ``events_per_s_pipelined["5ms"].parallel_fraction``, the lower of tiny and
+#: paper, measured on the development host while it gave an ideal kernel 1.65-2.0x on its 2
+#: cores (docs/budget.md "Engines")
+DEFAULT_CPU_PARALLEL_FRACTION = 0.2
 DEFAULT_CPU_PARALLEL_SOURCE = (
-    "eventad bench async --configs tiny,paper --parts graph: "
-    "scaling_model_5ms.stages.parallel_fraction_structural 0.33 (tiny) / 0.31 (paper), 5 ms "
-    "micro-batches (50 ms: 0.54 / 0.46), the 1-thread share of an update in the parts split "
-    "over the threads (tiled neighbour search, spline kernels); the 1 vs 2 thread fit was "
-    "0.0 / 0.05 on the shared 2-core development host, which gave an ideal parallel kernel "
-    "0.8-1.0x at 2 threads in the same run, 2026-12-22"
+    "eventad bench async --configs tiny,paper --parts graph --repeats 5: "
+    "events_per_s_pipelined['5ms'].parallel_fraction 0.60 (tiny) / 0.19 (paper), and 0.20 / "
+    "0.26 from 5 alternating 1-thread / pipelined runs (bench median 1.11x / 1.15x at 2 "
+    "threads), the lowest about 0.2; the runtime's structural upper bound (both serial lanes "
+    "overlapped, the split parts scaling perfectly) is 0.64 / 0.59; 2-core AMD EPYC, an ideal "
+    "parallel kernel 1.65-2.0x at 2 threads in the same runs, 2026-12-22"
 )
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)
