@@ -236,3 +236,20 @@ def test_rows_citing_is_the_numpy_mask(rng):
         np.testing.assert_array_equal(got, ref + start)
         assert got.dtype == np.int64
     assert ik.rows_citing(nbr, 0, 500, 10, 30).size > 0
+
+
+def test_rows_citing_flagged_is_the_numpy_mask(rng):
+    nbr = rng.integers(-1, 400, (500, 15))
+    for start, stop, s0, n_flag in ((0, 500, 10, 60), (37, 311, 0, 1), (200, 200, 0, 400),
+                                    (5, 90, 350, 200), (0, 500, 0, 0)):  # fmt: skip
+        flag = rng.random(n_flag) < 0.3
+        rel = nbr[start:stop] - s0
+        ok = (rel >= 0) & (rel < n_flag)
+        hit = np.zeros(rel.shape, bool)
+        hit[ok] = flag[rel[ok]]
+        got = ik.rows_citing_flagged(nbr, start, stop, s0, flag)
+        np.testing.assert_array_equal(got, np.flatnonzero(hit.any(axis=1)) + start)
+        assert got.dtype == np.int64
+    flag = np.zeros(60, bool)
+    flag[::7] = True
+    assert ik.rows_citing_flagged(nbr, 0, 500, 10, flag).size > 0

@@ -54,6 +54,7 @@ from eventad.runtime.graph.event_graph import (
     spiral_offsets,
 )
 from eventad.runtime.graph.tiled_search import empty_rings, run_tiles, tile_geometry
+from eventad.runtime.incremental.update_kernels import rows_citing_flagged
 
 #: new events below which the tiled search runs on the calling thread (same rows either way)
 PARALLEL_MIN_EVENTS = 2048
@@ -320,12 +321,8 @@ class IncrementalEventGraph:
         stop = s0 + int(np.searchsorted(t, t_max + self.params.time_gate_us, side="right"))
         flag = np.zeros(stop - s0, dtype=bool)
         flag[seqs - s0] = True
-        nbr = self.col("nbr", s0, stop)
-        rel = nbr - s0
-        ok = (rel >= 0) & (rel < flag.shape[0])
-        hit = np.zeros(nbr.shape, dtype=bool)
-        hit[ok] = flag[rel[ok]]
-        return np.flatnonzero(hit.any(axis=1)).astype(np.int64) + s0
+        b = self.store.base
+        return rows_citing_flagged(self.store.cols["nbr"], s0 - b, stop - b, s0, flag) + b
 
     def nbytes(self) -> int:
         """Memory held by the window and the FIFOs (bytes)."""

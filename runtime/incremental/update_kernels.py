@@ -34,6 +34,8 @@ tests/test_incremental_gnn.py checks them against those sequences.
 * ``pair_slots_range`` / ``pair_slots_of``: ``pair_slots`` of ``pair_keys_range`` /
   ``pair_keys`` in one pass, the voxel columns read from a [3, m] table (`voxel_columns`)
   instead of five integer divisions per edge;
+* ``rows_citing`` / ``rows_citing_flagged``: the rows with an in-edge from a seq range / from
+  flagged seqs (expiry's lost in-edges, a stage's out-neighbours), one pass each;
 * ``stage0_csr_reuse``: ``stage0_csr`` of conv b's rows copying the segments of conv a's CSR
   for the rows both convs compute (a row's segment depends only on the row and the graph);
 * ``stage0_csr_parallel``, ``segment_max_parallel``, ``basis_weights_parallel``: the same
@@ -608,6 +610,25 @@ def rows_citing(nbr, start, stop, s0, s1):  # pragma: no cover - compiled
         for j in range(k):
             v = nbr[r, j]
             if v >= s0 and v < s1:
+                out[c] = r
+                c += 1
+                break
+    return out[:c].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def rows_citing_flagged(nbr, start, stop, s0, flag):  # pragma: no cover - compiled
+    """Rows r in [start, stop) (ascending) with some ``nbr[r, j] - s0`` in [0, len(flag)) and
+    flagged there: int64 [R]; the mask ``flag[nbr - s0].any(axis=1)`` (out of range: False)
+    over those rows, in one pass without its [R, K] temporaries."""
+    k = nbr.shape[1]
+    n = flag.shape[0]
+    out = np.empty(max(stop - start, 0), np.int64)
+    c = 0
+    for r in range(start, stop):
+        for j in range(k):
+            v = nbr[r, j] - s0
+            if v >= 0 and v < n and flag[v]:
                 out[c] = r
                 c += 1
                 break
