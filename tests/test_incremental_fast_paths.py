@@ -253,3 +253,44 @@ def test_rows_citing_flagged_is_the_numpy_mask(rng):
     flag = np.zeros(60, bool)
     flag[::7] = True
     assert ik.rows_citing_flagged(nbr, 0, 500, 10, flag).size > 0
+
+
+def test_pooled_csr_and_out_of_segments_are_the_numpy_sequences(rng):
+    """A pooled level's extended CSR (root term, then in-edges in destination order with
+    lut_index keys) and its out-neighbours, against the mask-and-bincount forms they replace."""
+    from eventad.runtime.graph.spline import lut_index
+
+    m, r = 300, 3
+    keys = np.unique(rng.integers(0, m * m, 2500))
+    keys = keys[keys // m != keys % m]
+    src, dst = keys // m, keys % m
+    order = np.argsort(dst, kind="stable")
+    src_by_dst, dst_by_dst = src[order], dst[order]
+    starts = np.zeros(m + 1, np.int64)
+    np.cumsum(np.bincount(dst, minlength=m), out=starts[1:])
+    src_ptr = np.zeros(m + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=m), out=src_ptr[1:])
+    pos = rng.integers(0, 40, (m, 2))
+    for rows in (np.sort(rng.choice(m, 70, replace=False)), np.arange(m), np.zeros(0, np.int64)):
+        flag = np.zeros(m, bool)
+        flag[rows] = True
+        sel = flag[dst_by_dst]
+        es, ed = src_by_dst[sel], dst_by_dst[sel]
+        loc = np.full(m, -1, np.int64)
+        loc[rows] = np.arange(rows.size)
+        ptr = np.zeros(rows.size + 1, np.int64)
+        np.cumsum(np.bincount(loc[ed], minlength=rows.size), out=ptr[1:])
+        key = lut_index(pos[es, 0] - pos[ed, 0], pos[es, 1] - pos[ed, 1], r)
+        ref = ik.extend_csr(rows, es, key, ptr, -1)
+        got = ik.pooled_csr(rows.astype(np.int64), src_by_dst, starts, pos, r, -1)
+        for a, b in zip(got[:3], ref, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert got[3] == es.size
+        hit = np.zeros(m, bool)
+        hit[dst[flag[src]]] = True
+        np.testing.assert_array_equal(
+            ik.out_of_segments(rows.astype(np.int64), src_ptr, dst, m), np.flatnonzero(hit)
+        )
+    every = lut_index(pos[src, 0] - pos[dst, 0], pos[src, 1] - pos[dst, 1], r)
+    assert {0, (2 * r + 1) ** 2 - 1} <= set(every.tolist())  # offsets clipped both ways
+    assert ((every > 0) & (every < (2 * r + 1) ** 2 - 1)).any()  # and some inside the window

@@ -285,30 +285,6 @@ class _Conv:
         widx[~is_root] = 1 + np.searchsorted(wanted, key[~is_root])
         return widx, table
 
-    def apply(
-        self,
-        feats: np.ndarray,
-        rows: np.ndarray,
-        src: np.ndarray,
-        ptr: np.ndarray,
-        dx: np.ndarray,
-        dy: np.ndarray,
-        macs: MacCounter,
-    ) -> np.ndarray:
-        """S(feats) on ``rows``: root + bias + messages of the CSR edge list (src, ptr, dx, dy).
-
-        ``src`` are rows of ``feats``; edges of output row i are [ptr[i], ptr[i+1]).
-        """
-        key = lut_index(dx, dy, self.w.radius)
-        src_ext, key_ext, ptr_ext = _ik.extend_csr(
-            np.asarray(rows, np.int64),
-            np.asarray(src, np.int64),
-            key,
-            np.asarray(ptr, np.int64),
-            self.root_key,
-        )
-        return self.apply_ext(feats, src_ext, key_ext, ptr_ext, int(src.size), macs)
-
     def apply_ext(
         self,
         feats: np.ndarray,
@@ -365,22 +341,23 @@ class _PooledLevel:
         return self.stamp_before
 
     def set_keys(self, keys: np.ndarray) -> None:
+        """The level's edges: sorted unique keys src m + dst (so sorted by source), and the same
+        edges sorted by destination, with each voxel's segment in both orders."""
         self.keys = keys
         self.src = keys // self.m
         self.dst = keys % self.m
         order = _ik.stable_order(self.dst, self.m)  # np.argsort(dst, kind="stable")
-        self.src_by_dst = self.src[order]  # the same edges sorted by destination
-        self.dst_by_dst = self.dst[order]
+        self.src_by_dst = self.src[order]  # the same edges' sources sorted by destination
+        self.src_ptr = _segment_starts(self.src, self.m)  # voxel v's out-edges in src / dst
+        self.dst_ptr = _segment_starts(self.dst, self.m)  # its in-edges in src_by_dst
 
     def out_of(self, nodes: np.ndarray) -> np.ndarray:
-        """Destinations of edges leaving ``nodes``."""
+        """Destinations of edges leaving ``nodes`` (sorted, unique)."""
         if nodes.size == 0 or self.src.size == 0:
             return np.zeros(0, np.int64)
-        flag = np.zeros(self.m, bool)
-        flag[nodes] = True
-        hit = np.zeros(self.m, bool)
-        hit[self.dst[flag[self.src]]] = True
-        return np.flatnonzero(hit)
+        return _ik.out_of_segments(
+            nodes.astype(np.int64, copy=False), self.src_ptr, self.dst, self.m
+        )
 
 
 @dataclass
@@ -408,6 +385,13 @@ class _Pool1Work:
     hi: int
     base: int
     cols: dict[str, np.ndarray]
+
+
+def _segment_starts(ids: np.ndarray, m: int) -> np.ndarray:
+    """int64 [m + 1]: where each value 0..m-1's run starts in the sorted ``ids``, then ids.size."""
+    starts = np.zeros(m + 1, np.int64)
+    np.cumsum(np.bincount(ids, minlength=m), out=starts[1:])
+    return starts
 
 
 def _voxel(pos_norm: np.ndarray, vt: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
@@ -1251,18 +1235,17 @@ class IncrementalGNN:
         feats: np.ndarray,
         macs: MacCounter,
     ) -> np.ndarray:
-        """S(feats) on voxel rows ``rows_`` (sorted) of a pooled level."""
-        flag = np.zeros(lvl.m, bool)
-        flag[rows_] = True
-        sel = flag[lvl.dst_by_dst]
-        es, ed = lvl.src_by_dst[sel], lvl.dst_by_dst[sel]
-        loc = np.full(lvl.m, -1, np.int64)
-        loc[rows_] = np.arange(rows_.size)
-        ptr = np.zeros(rows_.size + 1, np.int64)
-        np.cumsum(np.bincount(loc[ed], minlength=rows_.size), out=ptr[1:])
-        dx = lvl.pos[es, 0] - lvl.pos[ed, 0]
-        dy = lvl.pos[es, 1] - lvl.pos[ed, 1]
-        return conv.apply(feats, rows_, es, ptr, dx, dy, macs)
+        """S(feats) on voxel rows ``rows_`` (sorted) of a pooled level: root + bias + the
+        messages of each row's in-edges (destination order) at whole-pixel offsets."""
+        src, key, ptr, n_msg = _ik.pooled_csr(
+            rows_.astype(np.int64, copy=False),
+            lvl.src_by_dst,
+            lvl.dst_ptr,
+            lvl.pos,
+            conv.w.radius,
+            conv.root_key,
+        )
+        return conv.apply_ext(feats, src, key, ptr, int(n_msg), macs)
 
     def _pool_next(self, si: int, lvl: _PooledLevel, nxt: _PooledLevel, oc, died, moved, newly):
         """Pool stage ``si`` (level ``lvl``) into the next level; returns (touched, edge dsts)."""

@@ -10,6 +10,9 @@ tests/test_incremental_gnn.py checks them against those sequences.
   LUT key ``(clip(dx) + r) (2r + 1) + clip(dy) + r`` (runtime/graph/spline.py ``lut_index``) and the
   root's key given by the caller (the LUT's root row, or ROOT_KEY = -1 in kernel mode);
 * ``extend_csr``: the same extended form (root first) of a given CSR edge list;
+* ``pooled_csr``: that form for rows of a pooled level from its destination-sorted edges, and
+  ``out_of_segments``: the destinations of edges leaving given voxels, from the source-sorted
+  ones (one pass over those rows' edges, not masks over every edge of the level);
 * ``pair_keys_range`` / ``pair_keys``: stage-1 voxel-pair keys ``vox[src] m + vox[dst]`` of
   level-0 edges whose ends lie in different voxels (with ``pair_slots``, the definitional form
   that the fused ``pair_slots_range`` / ``pair_slots_of`` below replace in the runtime; kept as
@@ -112,6 +115,51 @@ def stage0_csr(rows_seq, nbr, x, y, lo, base, r, root_key):  # pragma: no cover 
     for i in range(n):
         _stage0_fill(rows_seq, nbr, x, y, lo, base, r, root_key, self_key, ptr[i], src, key, i)
     return src, key, ptr, total - n
+
+
+@numba.njit(cache=True, nogil=True)
+def pooled_csr(rows, src_by_dst, dst_ptr, pos, r, root_key):  # pragma: no cover - compiled
+    """Extended CSR of pooled-level rows ``rows`` (voxel ids, sorted, int64 [R]): per row its root
+    term (src = the row, key ``root_key``), then its in-edges in ``src_by_dst`` order (the
+    level's edge sources sorted by destination; voxel v's: [dst_ptr[v], dst_ptr[v + 1])) with
+    the LUT key of pos[src] - pos[v] (int64 [m, 2] whole pixels). Returns (src [R + E], key
+    [R + E], ptr [R + 1], E): ``extend_csr`` of the rows' in-edges with ``lut_index`` keys, in
+    one pass over those edges instead of masks over every edge of the level."""
+    n = rows.shape[0]
+    ptr = np.empty(n + 1, np.int64)
+    ptr[0] = 0
+    for i in range(n):
+        v = rows[i]
+        ptr[i + 1] = ptr[i] + 1 + dst_ptr[v + 1] - dst_ptr[v]
+    total = ptr[n]
+    src = np.empty(total, np.int64)
+    key = np.empty(total, np.int64)
+    for i in range(n):
+        v = rows[i]
+        p = ptr[i]
+        src[p] = v
+        key[p] = root_key
+        p += 1
+        xv = pos[v, 0]
+        yv = pos[v, 1]
+        for j in range(dst_ptr[v], dst_ptr[v + 1]):
+            s = src_by_dst[j]
+            src[p] = s
+            key[p] = _lut_key(pos[s, 0] - xv, pos[s, 1] - yv, r)
+            p += 1
+    return src, key, ptr, total - n
+
+
+@numba.njit(cache=True, nogil=True)
+def out_of_segments(nodes, src_ptr, dst, m):  # pragma: no cover - compiled
+    """Sorted unique destinations of the edges leaving ``nodes`` (voxel ids), the level's edges
+    sorted by source (voxel v's: [src_ptr[v], src_ptr[v + 1]) of ``dst``); int64."""
+    hit = np.zeros(m, np.bool_)
+    for i in range(nodes.shape[0]):
+        v = nodes[i]
+        for j in range(src_ptr[v], src_ptr[v + 1]):
+            hit[dst[j]] = True
+    return np.flatnonzero(hit).astype(np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
