@@ -66,11 +66,11 @@ DEFAULT_CPU_GATHER_EFFICIENCY = 0.05
 DEFAULT_CPU_PARALLEL_FRACTION = 0.2
 DEFAULT_CPU_PARALLEL_SOURCE = (
     "eventad bench async --configs tiny,paper --parts graph --repeats 5: "
-    "events_per_s_pipelined['5ms'].parallel_fraction 0.60 (tiny) / 0.19 (paper), and 0.20 / "
-    "0.26 from 5 alternating 1-thread / pipelined runs (bench median 1.11x / 1.15x at 2 "
-    "threads), the lowest about 0.2; the runtime's structural upper bound (both serial lanes "
-    "overlapped, the split parts scaling perfectly) is 0.64 / 0.59; 2-core AMD EPYC, an ideal "
-    "parallel kernel 1.65-2.0x at 2 threads in the same runs, 2026-12-22"
+    "events_per_s_pipelined['5ms'].parallel_fraction 0.48 (tiny) / 0.28 (paper), an earlier "
+    "run 0.60 / 0.19, and 0.20 / 0.26 from 5 alternating 1-thread / pipelined runs (1.11x / "
+    "1.15x at 2 threads); the lowest, about 0.2; the runtime's structural upper bound (both "
+    "serial lanes overlapped, the split parts scaling perfectly) is 0.66 / 0.59; 2-core AMD "
+    "EPYC, an ideal parallel kernel 1.65-2.0x at 2 threads in the same runs, 2026-12-22"
 )
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)
