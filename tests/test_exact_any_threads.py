@@ -346,8 +346,10 @@ def test_pipelined_worker_errors_raise_at_the_next_call(net, monkeypatch):
 
         monkeypatch.setattr(network.IncrementalGNN, "_compute_levels", broken)
         gnn.update(ev[:200], int(ev["t"][199]))
+        gnn._deferred_out = (np.array([0]), gnn.graph.col("out")[:1] + 1.0)  # as if held back
         with pytest.raises(RuntimeError, match="stages 1..4 failed"):
             gnn.stage(4)
+        assert gnn._deferred_out is None  # the held-back stage-0 outputs were written anyway
 
 
 @pytest.mark.parametrize(

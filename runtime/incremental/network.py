@@ -778,13 +778,15 @@ class IncrementalGNN:
         if running is None:
             return MacCounter()
         future, stats = running
-        with self._part("stages1_4_wait"):
-            done_rows, done_macs = future.result()
+        try:
+            with self._part("stages1_4_wait"):
+                done_rows, done_macs = future.result()
+        finally:  # the event rows are whole again, whether the worker finished or failed
+            self._write_deferred()
         for key, n in done_macs.counts.items():
             self.macs.add(key, n)
             stats.macs.add(key, n)
         stats.rows.update(done_rows)
-        self._write_deferred()
         return done_macs
 
     @property
