@@ -738,3 +738,27 @@ def test_replace_keys_is_the_numpy_set_update(rng):
         came = np.sort(rng.choice(pool, int(rng.integers(0, 200)), replace=False))
         want = np.union1d(keys[~np.isin(keys, gone, assume_unique=True)], came)
         np.testing.assert_array_equal(replace_keys(keys, gone, came), want)
+
+
+def test_lazy_read_work_is_reported_by_the_next_update(net, rng):
+    """Lazy mode: stages 1..4 that a read computes are reported by the next update (or flush),
+    so the reports add up to ``macs``; without the read that update would not report them."""
+    ev = random_events(rng, 3000, 320, 240, duration_us=30_000)
+    maps = _random_maps(net, rng)
+    a, b = IncrementalGNN(net, 20_000, lazy=True), IncrementalGNN(net, 20_000, lazy=True)
+    reports = {id(a): 0, id(b): 0}
+    chunks = np.array_split(ev, 3)
+    for g in (a, b):
+        g.set_frame(maps)
+        reports[id(g)] += g.update(chunks[0]).macs.total()
+    read_macs = a.macs.total()
+    a.stage(4)  # computes the pending stages 1..4
+    read_macs = a.macs.total() - read_macs
+    assert read_macs > 0
+    got_a, got_b = a.update(chunks[1]), b.update(chunks[1])
+    assert got_a.macs.total() > got_b.macs.total()  # a's includes what the read computed
+    for g, got in ((a, got_a), (b, got_b)):
+        reports[id(g)] += got.macs.total()
+        last = g.flush()
+        reports[id(g)] += last.macs.total() if last is not None else 0
+        assert reports[id(g)] == g.macs.total()

@@ -46,7 +46,7 @@ _BLAS_FIRST = None  # the first threadpool_limits object: it restores the librar
 _LISTENERS: list[Callable[[int | None], None]] = []
 _POOL: ThreadPoolExecutor | None = None  # worker threads of `run_each` (made at first use)
 _POOL_WORKERS = [0]  # its worker count
-_BACKGROUND: ThreadPoolExecutor | None = None  # the one worker of `background` (first use)
+_BACKGROUND: ThreadPoolExecutor | None = None  # the one worker of `run_beside` (first use)
 _RUNNING_BESIDE = [0]  # background work items running now: each holds one core (`apply`)
 _LOCAL = threading.local()  # .background: this thread is the background worker
 

@@ -121,6 +121,11 @@ class MacCounter:
         if n:
             self.counts[key] = self.counts.get(key, 0) + int(n)
 
+    def add_all(self, other: MacCounter) -> None:
+        """Add every count of ``other``."""
+        for key, n in other.counts.items():
+            self.add(key, n)
+
     def total(self) -> int:
         return int(sum(self.counts.values()))
 
@@ -489,9 +494,9 @@ class IncrementalGNN:
     events with ``t <= t_now - window_us``; ``set_frame(maps)`` makes the 5 fusion maps of a
     new RGB frame current. ``stage(i)`` returns stage i's nodes in batch order. ``tiles``: the
     neighbour search's column tiles (runtime/graph/tiled_search.py; any count gives the same
-    bits, as does any thread count). ``pipeline``: stages 1..4 of an update run beside the next
-    update on a worker thread (module docstring; same bits, eager mode only; with one graph
-    thread it runs as the eager runtime).
+    bits, as does any thread count). ``pipeline``: pool 1's features and stages 1..4 of an
+    update run beside the next update on a worker thread (module docstring; same bits, eager
+    mode only; with one graph thread it runs as the eager runtime).
     """
 
     def __init__(
@@ -730,8 +735,7 @@ class IncrementalGNN:
         # lazy mode: stages 1..4 that a read computed since the last report (already in `before`)
         read_rows, read_macs = self._take_unreported()
         read_rows.update(rows)
-        for key, n in read_macs.counts.items():
-            macs.add(key, n)
+        macs.add_all(read_macs)
         stats = UpdateStats(n1 - n0, e1 - e0, delta.dropped_late, read_rows, macs)
         if background:
             self._start_stages(stats, work)
@@ -783,9 +787,8 @@ class IncrementalGNN:
                 done_rows, done_macs = future.result()
         finally:  # the event rows are whole again, whether the worker finished or failed
             self._write_deferred()
-        for key, n in done_macs.counts.items():
-            self.macs.add(key, n)
-            stats.macs.add(key, n)
+        self.macs.add_all(done_macs)
+        stats.macs.add_all(done_macs)
         stats.rows.update(done_rows)
         return done_macs
 
@@ -819,11 +822,11 @@ class IncrementalGNN:
         if self._pending is None:
             return
         rows, macs = self._unreported
-        before = self.macs.copy()
+        done = MacCounter()
         with self._part("stages1_4"):
-            self._compute_levels(self._take_pending(), rows, self.macs)
-        for key, n in self.macs.minus(before).counts.items():
-            macs.add(key, n)
+            self._compute_levels(self._take_pending(), rows, done)
+        self.macs.add_all(done)
+        macs.add_all(done)
 
     def _part(self, name: str):
         """``self.timer.part(name)``, or a no-op context without a timer."""

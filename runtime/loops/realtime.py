@@ -39,10 +39,11 @@ kernels release the GIL. The update's ``latency_ms`` includes any wait for the C
 (``frame_wait_ms``).
 
 Pipeline (``pipeline``, default on; `run_clip_async` builds the graph state with it). With more
-than one graph thread, stages 1..4 of an update run on a worker thread beside the next update's
-search and stage 0 (`IncrementalGNN(pipeline=True)`); a head evaluation waits for them, so a
-boundary that reads the graph output (a frame, a head tick with visible tracks) costs what it
-did, and the gain is at the boundaries that do not read (the head at frames only, no tracks).
+than one graph thread, pool 1's features and stages 1..4 of an update run on a worker thread
+beside the next update's search and stage 0 (`IncrementalGNN(pipeline=True)`); a head
+evaluation waits for them, so a boundary that reads the graph output (a frame, a head tick with
+visible tracks) costs what it did, and the gain is at the boundaries that do not read (the head
+at frames only, no tracks).
 Same bits, the same ``macs`` per boundary (an update's stats are complete once its stages 1..4
 are waited for); a boundary's ``latency_ms`` holds its own work on the loop's thread and what it
 waited for of the boundary before.
@@ -454,6 +455,7 @@ def run_realtime(
     lag_us = opts.max_lag_ms * 1000.0
     sub = 1
     macs0 = gnn.macs.total()
+    update_stats: list[list] = []  # per boundary: the UpdateStats of its updates
     w0 = clock()
     wall_start = w0
     last_frame = -1
@@ -528,7 +530,7 @@ def run_realtime(
             step = opts.micro_batch_events or max(1, ev.shape[0])
             chunks = [ev[i : i + step] for i in range(0, ev.shape[0], step)] or [ev]
             inserted = 0
-            boundary_stats = []
+            boundary_stats: list = []  # complete once the pipelined worker is waited for
             for j, chunk in enumerate(chunks):  # by count: each chunk up to its last event's time
                 t_now = b if j == len(chunks) - 1 else int(chunk["t"][-1])
                 stats = gnn.update(chunk, t_now)
@@ -563,20 +565,21 @@ def run_realtime(
                     "events": inserted,
                     "latency_ms": (t_up1 - t_up0) * 1e3,
                     "lag_ms": max(lag, end_lag) / 1e3,
-                    "macs": boundary_stats,  # summed below, once every update is complete
+                    "macs": 0,  # set below, from update_stats
                     "subsample": sub,
                     "updates": len(chunks),
                     "frame_wait_ms": frame_wait * 1e3,
                 }
             )
+            update_stats.append(boundary_stats)
             res.peak_state_bytes = max(res.peak_state_bytes, gnn.nbytes())
             k += 1
     finally:
         if prefetch is not None:
             prefetch.close()
     gnn.wait()  # pipelined: the last update's stages 1..4 complete its stats
-    for u in res.updates:
-        u["macs"] = sum(st.macs.total() for st in u["macs"])
+    for u, stats_b in zip(res.updates, update_stats, strict=True):
+        u["macs"] = sum(st.macs.total() for st in stats_b)
     res.wall_s = clock() - wall_start
     res.macs = gnn.macs.total() - macs0
     return res
