@@ -258,20 +258,25 @@ def _levels_digest(gnn) -> str:
     return h.hexdigest()
 
 
-def test_pipelined_worker_as_late_as_it_can_same_bits(net, monkeypatch):
+@pytest.mark.parametrize("stream", ["steady", "bursts"])
+def test_pipelined_worker_as_late_as_it_can_same_bits(net, monkeypatch, stream):
     """The worker held back until the next update waits for it, so it reads the event rows
     after that update's search, row insertion and stage 0 (whose new outputs of old rows are held
     back until the worker is done). The pooled levels it leaves are the eager state after its
     update, every update, and so is the final state. The store is sized to compact (move rows
-    without growing) during the run; the runtime waits for the worker before a move, a guard:
-    `RowStore.reserve` leaves the rows it moves from in place (it keeps half the buffer free),
-    so a worker reading them would still read the right values."""
+    without growing) during the run, while a worker reads the rows as they were: a move keeps
+    the running worker's rows in place, its update's expired ones included (``keep_from``;
+    tests/test_incremental_graph.py checks the store's side). "bursts" alternates dense and
+    sparse 10 ms, so updates expire more events than they insert."""
     import threading
 
     from eventad.runtime.incremental import network
 
     rng = np.random.default_rng(8)
     ev = random_events(rng, 16_000, 320, 240, duration_us=160_000, clustered=True)
+    if stream == "bursts":
+        sparse = (ev["t"] - ev["t"][0]) // 10_000 % 2 == 1
+        ev = ev[~sparse | (rng.random(ev.shape[0]) < 0.1)]
     t = ev["t"]
     steps = list(range(int(t[0]) + 5_000, int(t[-1]) + 5_001, 5_000))
     maps = _maps(net, rng)
@@ -319,7 +324,7 @@ def test_pipelined_worker_as_late_as_it_can_same_bits(net, monkeypatch):
             pytest.skip("numba allows one thread here: nothing runs on the worker")
         got = run(True, lambda g: None)
     assert len(held) == len(steps) and all(held)  # every update's worker waited
-    assert len(set(moves)) >= 3  # the store moved its rows while a worker was running
+    assert len(set(moves)) >= (3 if stream == "steady" else 2)  # moves while a worker ran
     assert joined == eager_levels
     np.testing.assert_array_equal(got.graph.col("out"), ref.graph.col("out"))
     assert _levels_digest(got) == _levels_digest(ref)

@@ -179,12 +179,13 @@ def test_parallel_bookkeeping_kernels_are_the_serial_ones(rng):
     from eventad.runtime.graph.spline import spline_basis
 
     idx, w = spline_basis(rng.random((50, 2)), 5)
-    ref = np.empty((50, 9, 7), np.float32)
-    ik.basis_weights(idx, w, k64, ref)
+    rows = rng.permutation(60)[:50]
+    ref = np.zeros((60, 9, 7), np.float32)
+    ik.basis_weights(idx, w, k64, ref, rows)
     for nt in (1, 2):
         with threads.use_threads(nt):
-            out = np.empty_like(ref)
-            ik.basis_weights_parallel(idx, w, k64, out)
+            out = np.zeros_like(ref)
+            ik.basis_weights_parallel(idx, w, k64, out, rows)
         np.testing.assert_array_equal(out, ref)
 
 
@@ -294,3 +295,20 @@ def test_pooled_csr_and_out_of_segments_are_the_numpy_sequences(rng):
     every = lut_index(pos[src, 0] - pos[dst, 0], pos[src, 1] - pos[dst, 1], r)
     assert {0, (2 * r + 1) ** 2 - 1} <= set(every.tolist())  # offsets clipped both ways
     assert ((every > 0) & (every < (2 * r + 1) ** 2 - 1)).any()  # and some inside the window
+
+
+def test_missing_keys_and_cached_slots_are_the_numpy_masks(rng):
+    """`missing_keys`: np.unique of the keys >= 0 not cached; `cached_slots`: each key's cache
+    entry, 0 for root terms (-1); the scratch flags are all False again afterwards."""
+    for n_slots, n_keys in ((1, 0), (49, 30), (7569, 600), (7569, 20_000)):
+        slot = np.where(rng.random(n_slots) < 0.5, rng.integers(1, 500, n_slots), -1)
+        key = rng.integers(-1, n_slots, n_keys)
+        seen = np.zeros(n_slots, np.bool_)
+        off = key[key >= 0]
+        np.testing.assert_array_equal(
+            ik.missing_keys(key, slot, seen), np.unique(off[slot[off] < 0])
+        )
+        assert not seen.any()
+        want = np.zeros(n_keys, np.int64)
+        want[key >= 0] = slot[off]
+        np.testing.assert_array_equal(ik.cached_slots(key, slot), want)

@@ -679,6 +679,10 @@ def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng
         n_new = np.unique(key[key >= 0]).size - cached.size
         assert macs.counts.get("t.lutbuild", 0) - built0 == n_new * 4 * ci * co
         assert small.n_cached <= small.max_entries
+        built1 = macs.counts.get("t.lutbuild", 0)
+        idx_s, tab_s = small.weights_of_keys(key, macs)  # all cached now: nothing is built
+        np.testing.assert_array_equal(tab_s[idx_s], tab_b[idx_b])
+        assert macs.counts.get("t.lutbuild", 0) == built1
 
 
 def test_kernel_mode_request_larger_than_the_offset_cache(net, rng):
@@ -723,9 +727,15 @@ def test_basis_weight_kernel_is_the_einsum_bit_for_bit(rng):
 
     k64 = rng.standard_normal((25, 9, 7))
     idx, w = spline_basis(rng.random((50, 2)), 5)
+    want = np.einsum("ek,ekio->eio", w, k64[idx]).astype(np.float32)
     out = np.empty((50, 9, 7), np.float32)
-    basis_weights(idx, w, k64, out)
-    np.testing.assert_array_equal(out, np.einsum("ek,ekio->eio", w, k64[idx]).astype(np.float32))
+    basis_weights(idx, w, k64, out, np.arange(50))
+    np.testing.assert_array_equal(out, want)
+    rows = rng.permutation(80)[:50]  # into chosen rows of a larger table (the cache's free ones)
+    table = np.full((80, 9, 7), np.nan, np.float32)
+    basis_weights(idx, w, k64, table, rows)
+    np.testing.assert_array_equal(table[rows], want)
+    assert np.isnan(np.delete(table, rows, axis=0)).all()  # nothing else written
 
 
 def test_replace_keys_is_the_numpy_set_update(rng):

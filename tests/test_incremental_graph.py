@@ -279,6 +279,70 @@ def test_row_store_moves_and_grows():
     assert s.capacity < 64  # a sliding window of <= 9 + 6 rows never needs a large buffer
 
 
+def test_row_store_move_leaves_the_kept_rows_old_place_unwritten():
+    """A reader holding the store's arrays and base from before a move (the pipelined runtime's
+    worker) reads unchanged rows for every seq >= keep_from, however the rows are written after
+    the move, until the next move: a move writes only below the kept rows' old place."""
+    rng = np.random.default_rng(3)
+    s = RowStore(16)
+    s.add("v", (), np.int64, fill=-1)
+    seq, lo, checked = 0, 0, 0
+    for _ in range(400):
+        n = int(rng.integers(0, 12))
+        keep = max(0, lo - int(rng.integers(0, 8)))  # a reader's rows start before the live ones
+        old_cols, old_base = s.cols["v"], s.base
+        old_rows = {q: int(old_cols[q - old_base]) for q in range(max(keep, old_base), seq)}
+        s.reserve(seq + n, keep_from=keep, written_until=seq)
+        s.cols["v"][seq - s.base : seq + n - s.base] = np.arange(seq, seq + n)
+        if s.base != old_base:  # moved (in place, or into new arrays)
+            checked += 1
+            got = {q: int(old_cols[q - old_base]) for q in old_rows}
+            assert got == old_rows
+        seq += n
+        lo = max(lo, seq - int(rng.integers(5, 30)))
+    assert checked >= 10
+
+
+def test_update_keeps_a_readers_rows_in_place():
+    """``update(keep_from=s)``: the rows from seq s on stay where a reader holding the arrays
+    from before finds them (the pipelined runtime's worker reads the update before's expired and
+    live rows), also when an update expires more events than it inserts. Without it a move may
+    write over those expired rows: the stream (dense, then sparse 5 ms at a time, the window
+    about half the buffer) has such moves, so the parameter is what keeps them."""
+    rng = np.random.default_rng(1)
+    p = GraphParams(24, 18, 3, 5_000, 8)
+    ev = random_events(rng, 14_000, 24, 18, duration_us=60_000)
+    sparse = (ev["t"] - ev["t"][0]) // 5_000 % 2 == 1
+    ev = ev[~sparse | (rng.random(ev.shape[0]) < 0.05)]
+    t0 = int(ev["t"][0])
+    overwritten = {}
+    for keep in (True, False):
+        g = IncrementalEventGraph(p, 6_000, capacity=2048)
+        reads_from, overwritten[keep], moves = None, 0, 0  # moves while a reader reads
+        for t_end in range(t0 + 2_000, t0 + 60_001, 2_000):
+            batch = ev[(ev["t"] > t_end - 2_000) & (ev["t"] <= t_end)]
+            cols, base = dict(g.store.cols), g.store.base
+            before = {}
+            if reads_from is not None:
+                # not "nbr": the update's re-search rewrites old rows' lists before any move
+                before = {f: cols[f][reads_from - base : g.hi - base].copy() for f in "xytp"}
+            lo_before = g.lo
+            g.update(batch, t_end, keep_from=reads_from if keep else None)
+            if g.store.base == base:  # not moved: the update writes its rows in place
+                reads_from = lo_before
+                continue
+            moves += 1
+            same = all(
+                np.array_equal(cols[name][reads_from - base : reads_from - base + len(v)], v)
+                for name, v in before.items()
+            )
+            assert same or not keep, t_end
+            overwritten[keep] += not same
+            reads_from = lo_before
+        assert moves >= 2
+    assert overwritten[False] > 0  # the case exists in this stream
+
+
 def test_bad_input_is_an_input_error():
     g = IncrementalEventGraph(GraphParams(8, 8, 1, 1000), 5_000)
     ev = np.zeros(3, EVENT_DTYPE)

@@ -462,3 +462,92 @@ def test_run_beside_holds_one_core_while_it_runs(count):
     with pytest.raises(ValueError, match="beside"):
         threads.run_beside(boom).result(timeout=30)
     assert threads._RUNNING_BESIDE[0] == 0
+
+
+def _run_beside_until(release) -> object:
+    """`run_beside` work that holds the worker until ``release`` is set."""
+    return threads.run_beside(lambda: release.wait(timeout=30))
+
+
+def test_run_each_items_of_the_caller_go_to_the_worker_when_its_work_ends():
+    """While `run_beside` work runs, the caller's `run_each` items are also offered to the
+    worker: it takes them when its work ends (here: item 1, while the caller is held in item 0
+    until another thread has run it), and an item's error reaches the caller."""
+    import threading
+
+    release, second = threading.Event(), threading.Event()
+    ran: dict[int, str] = {}
+
+    def work(i: int) -> None:
+        ran[i] = threading.current_thread().name
+        if i == 0:
+            release.set()  # the worker's own work ends: it is free to take item 1
+            assert second.wait(timeout=30)
+        else:
+            second.set()
+
+    future = _run_beside_until(release)
+    assert threads.lanes_share()  # the caller's lane, while the worker runs
+    threads.run_each(work, 2)
+    future.result(timeout=30)
+    assert ran[0] == threading.current_thread().name
+    assert ran[1].startswith("graph-beside")
+    assert not threads.lanes_share()
+
+    def boom(i: int) -> None:
+        if i == 0:
+            release.set()
+            second.wait(timeout=30)
+        else:
+            second.set()
+            raise ValueError("item on the worker")
+
+    release.clear(), second.clear()
+    future = _run_beside_until(release)
+    with pytest.raises(ValueError, match="item on the worker"):
+        threads.run_each(boom, 2)
+    future.result(timeout=30)
+
+
+def test_wait_beside_runs_the_workers_items_meanwhile():
+    """A caller waiting in `wait_beside` takes the items the worker's `run_each` offers (the
+    worker is held in its first item until another thread ran the other); the worker's kernels
+    see `lanes_share` only while someone waits; the result and errors come back."""
+    import threading
+    import time
+
+    ran: dict[int, str] = {}
+    other = threading.Event()
+    share_seen: list[bool] = []
+
+    def work(i: int) -> None:
+        ran[i] = threading.current_thread().name
+        if not other.is_set() and len(ran) == 1:
+            assert other.wait(timeout=30)  # whichever thread came first waits for the other
+        else:
+            other.set()
+
+    def beside() -> int:
+        share_seen.append(threads.lanes_share())  # nobody waits yet
+        started.set()
+        deadline = time.monotonic() + 30
+        while not threads._WAITING[0] and time.monotonic() < deadline:  # the caller is waiting
+            time.sleep(0.001)
+        share_seen.append(threads.lanes_share())
+        threads.run_each(work, 2)
+        return 7
+
+    started = threading.Event()
+    future = threads.run_beside(beside)
+    assert started.wait(timeout=30)
+    assert threads.wait_beside(future) == 7
+    assert share_seen == [False, True]
+    assert sorted(ran) == [0, 1]
+    assert {ran[0][:12], ran[1][:12]} == {"graph-beside", threading.current_thread().name[:12]}
+    assert threads._WAITING[0] == 0
+
+    def fails() -> None:
+        raise ValueError("worker")
+
+    with pytest.raises(ValueError, match="worker"):
+        threads.wait_beside(threads.run_beside(fails))

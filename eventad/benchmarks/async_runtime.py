@@ -104,7 +104,7 @@ def throughput(
 ) -> dict:
     """Full-speed updates of ``micro_us`` into ``window_us`` over ``stream_us`` of events.
 
-    The row store is sized up front for the stream's largest window plus micro-batch (as a
+    The row store is sized up front for the stream's largest window plus two micro-batches (as a
     deployment sizes it from ``max_window_events``), so no buffer growth lands in the timing.
     ``pipeline``: stages 1..4 run beside the next update (`IncrementalGNN(pipeline=True)`); the
     wall time then ends when the last update's stages are done, and their part times
@@ -123,7 +123,10 @@ def throughput(
     ticks = np.arange(t_start - warm_us, t_start + stream_us + micro_us, micro_us)
     upto = np.searchsorted(t, ticks, side="right")
     live = upto - np.searchsorted(t, ticks - window_us, side="right")
-    need = 2 * int(live.max() + np.diff(upto).max(initial=0))
+    # live window + the batch being inserted + (pipelined) the batch before, whose expired
+    # rows a running worker still reads (`IncrementalEventGraph.update` keep_from); twice
+    # that, since a move leaves half the buffer free
+    need = 2 * int(live.max() + 2 * np.diff(upto).max(initial=0))
     gnn = IncrementalGNN(
         net,
         window_us,

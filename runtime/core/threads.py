@@ -19,7 +19,6 @@ at 2 threads (measured on AVX2: 12 % of the batch runtime's stage-1 features dif
 
 from __future__ import annotations
 
-import itertools
 import os
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -162,36 +161,134 @@ def use_threads(n: int | None) -> Iterator[int]:
             graph_threads(old)
 
 
+class _Items:
+    """The items 0..count-1 of one `run_each` call: each taken once, by whichever thread drains
+    next; ``done`` is set when every taken item has finished. The first error is kept and the
+    items not yet taken are skipped."""
+
+    def __init__(self, work: Callable[[int], None], count: int) -> None:
+        self.work, self.count = work, count
+        self._next = 0
+        self._left = count
+        self._lock = threading.Lock()
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+    def _take(self) -> int:
+        with self._lock:
+            i = self._next
+            if i >= self.count:
+                return -1
+            self._next = i + 1
+            return i
+
+    @property
+    def open(self) -> bool:
+        """Some item is not taken yet."""
+        return self._next < self.count
+
+    def drain(self) -> None:
+        """Run items until none is left to take."""
+        while (i := self._take()) >= 0:
+            try:
+                if self.error is None:
+                    self.work(i)
+            except BaseException as e:  # noqa: BLE001 - raised by the caller of run_each
+                if self.error is None:
+                    self.error = e
+            finally:
+                with self._lock:
+                    self._left -= 1
+                    if self._left == 0:
+                        self.done.set()
+
+
+_COND = threading.Condition()  # the background worker's offered items, and its ends
+_OFFERED: list[_Items] = []  # run_each items of the background worker, open to a waiting caller
+_WAITING = [0]  # callers in `wait_beside` now
+
+
 def run_each(work: Callable[[int], None], count: int, n: int | None = None) -> None:
     """``work(i)`` for i in 0..count-1 on ``n`` threads (default `apply()`): the calling thread
     and n - 1 pool workers each take the next i until none is left (items of uneven cost, or a
     core another job holds, balance). ``work`` should release the GIL (a ``nogil`` numba
-    kernel); what it writes must not depend on which thread runs it. Exceptions propagate."""
+    kernel); what it writes must not depend on which thread runs it. Exceptions propagate.
+
+    The two lanes of `run_beside` share their cores here: items of the caller's lane are also
+    offered to the background worker (taken when its current work ends), and items of the
+    background worker to a caller waiting for it in `wait_beside`. So a lane that finishes
+    first helps the other instead of idling."""
     global _POOL
+    if count <= 0:
+        return
     n = apply() if n is None else int(n)
     n = max(1, min(n, count))
-    if n == 1:
-        for i in range(count):
-            work(i)
-        return
-    with _LOCK:
-        if _POOL is None or _POOL_WORKERS[0] < n - 1:  # grown to the largest count asked
-            # a smaller pool is dropped, not shut down: a caller on another thread may hold it
-            _POOL = ThreadPoolExecutor(n - 1, thread_name_prefix="graph")
-            _POOL_WORKERS[0] = n - 1
-        pool = _POOL
-    items = itertools.count()  # next() is atomic under the GIL
-
-    def drain() -> None:
-        for i in items:
-            if i >= count:
-                return
-            work(i)
-
-    futures: Sequence = [pool.submit(drain) for _ in range(n - 1)]
-    drain()
+    items = _Items(work, count)
+    futures: Sequence = ()
+    if n > 1:
+        with _LOCK:
+            if _POOL is None or _POOL_WORKERS[0] < n - 1:  # grown to the largest count asked
+                # a smaller pool is dropped, not shut down: a caller on another thread may hold it
+                _POOL = ThreadPoolExecutor(n - 1, thread_name_prefix="graph")
+                _POOL_WORKERS[0] = n - 1
+            pool = _POOL
+        futures = [pool.submit(items.drain) for _ in range(n - 1)]
+    background = getattr(_LOCAL, "background", False)
+    if count > 1 and background:
+        with _COND:
+            _OFFERED.append(items)
+            _COND.notify_all()
+    elif count > 1 and _RUNNING_BESIDE[0] and _BACKGROUND is not None:
+        _BACKGROUND.submit(items.drain)  # after the worker's current work: its core, then free
+    try:
+        items.drain()
+        items.done.wait()
+    finally:
+        if background and count > 1:
+            with _COND:
+                _OFFERED.remove(items)
     for f in futures:
         f.result()
+    if items.error is not None:
+        raise items.error
+
+
+def lanes_share() -> bool:
+    """Work split into `run_each` items now may be shared by the other lane, so work worth
+    splitting should go through `run_each` even at one thread (`apply()` == 1): on the
+    caller's thread while `run_beside` work runs (the worker takes items when its work ends),
+    on the worker while a caller waits for it in `wait_beside` (else one call is cheaper)."""
+    if getattr(_LOCAL, "background", False):
+        return bool(_WAITING[0])
+    return bool(_RUNNING_BESIDE[0])
+
+
+def wait_beside(future: Future[T]) -> T:
+    """``future.result()`` for `run_beside` work, this thread helping meanwhile with the items
+    the background worker's `run_each` calls offer (the core would idle otherwise)."""
+    if _BACKGROUND is None:
+        return future.result()
+
+    def wake(_: Future) -> None:
+        with _COND:
+            _COND.notify_all()
+
+    future.add_done_callback(wake)
+    with _LOCK:
+        _WAITING[0] += 1
+    try:
+        while True:
+            with _COND:
+                while not future.done() and not any(it.open for it in _OFFERED):
+                    _COND.wait()
+                if future.done():
+                    break
+                items = next(it for it in _OFFERED if it.open)
+            items.drain()
+    finally:
+        with _LOCK:
+            _WAITING[0] -= 1
+    return future.result()
 
 
 def _mark_background() -> None:

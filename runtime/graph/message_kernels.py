@@ -56,6 +56,7 @@ from eventad.runtime.core import threads
 FASTMATH = {"nnan", "ninf"}
 NARROW_COUT = 16  # generic loop, C_out at or below: two accumulators, no zero skip
 PARALLEL_MIN_MACS = 1 << 24  # below: the serial kernel (~2-4 ms of work; docs/threads.md)
+SHARED_MIN_MACS = 1 << 22  # lanes sharing cores: run_each chunks from here (~1 ms of work)
 LANES = 16  # float32 lanes of one vector accumulator (<16 x float>: one zmm or two ymm)
 # (tile width W = output channels per pass over a row's edges, partial sums K, zero inputs
 # skipped); K x W / 16 vector accumulators (8 zmm at most) stay in registers; measured choice
@@ -272,6 +273,16 @@ def parallel_chunks(ptr: np.ndarray, macs_per_edge: int) -> np.ndarray | None:
     return row_chunks(ptr, min(n, 4 * k))
 
 
+def shared_chunks(ptr: np.ndarray, macs_per_edge: int) -> np.ndarray | None:
+    """Row bounds of `threads.run_each` chunks while the two lanes of the pipelined runtime
+    share their cores (`threads.lanes_share`), or None (then `parallel_chunks` decides). From
+    ``SHARED_MIN_MACS`` on: a chunk costs a call, not a parallel launch, so smaller work pays."""
+    n = ptr.shape[0] - 1
+    if n < 2 or int(ptr[-1]) * int(macs_per_edge) < SHARED_MIN_MACS or not threads.lanes_share():
+        return None
+    return row_chunks(ptr, min(n, 2 * threads.get_graph_threads()))
+
+
 def csr_messages(feats, src, widx, ptr, table, out) -> None:
     """out[i] += sum over e in [ptr[i], ptr[i+1]) of feats[src[e]] @ table[widx[e]] (float32).
 
@@ -288,11 +299,19 @@ def csr_messages(feats, src, widx, ptr, table, out) -> None:
     src, widx = np.ascontiguousarray(src), np.ascontiguousarray(widx)
     ptr = np.ascontiguousarray(ptr, np.int64)
     dst = np.ascontiguousarray(out, np.float32)  # out itself where it is already
-    bounds = parallel_chunks(ptr, feats.shape[1] * out.shape[1])
-    if bounds is None:
-        csr_messages_serial(feats, src, widx, ptr, table, dst, 0, n)
+    shared = shared_chunks(ptr, feats.shape[1] * out.shape[1])
+    if shared is not None:
+
+        def chunk(c: int) -> None:
+            csr_messages_serial(feats, src, widx, ptr, table, dst, shared[c], shared[c + 1])
+
+        threads.run_each(chunk, shared.shape[0] - 1)
     else:
-        csr_messages_parallel(feats, src, widx, ptr, table, dst, bounds)
+        bounds = parallel_chunks(ptr, feats.shape[1] * out.shape[1])
+        if bounds is None:
+            csr_messages_serial(feats, src, widx, ptr, table, dst, 0, n)
+        else:
+            csr_messages_parallel(feats, src, widx, ptr, table, dst, bounds)
     if dst is not out:
         out[...] = dst
 

@@ -84,7 +84,13 @@ class RowStore:
         """Make rows up to ``end_seq`` (exclusive) addressable; rows before ``keep_from`` may go.
 
         Only the rows before ``written_until`` (default: every row) hold data: a move copies
-        the rows [keep_from, written_until), not the unused tail of the buffer."""
+        the rows [keep_from, written_until), not the unused tail of the buffer.
+
+        A move never writes where the kept rows were, nor after them: it happens when the buffer
+        is full and leaves at least half of it free, so the kept rows' old place starts past
+        ``end_seq - keep_from``, the last row the new addressing can reach before the next move;
+        growth writes new arrays. A reader holding the old arrays and ``base`` (the pipelined
+        runtime's worker) therefore reads unchanged rows for every seq >= ``keep_from``."""
         if end_seq - self.base <= self.capacity:
             return
         keep_from = max(keep_from, self.base)
@@ -197,15 +203,15 @@ class IncrementalEventGraph:
         return ev
 
     # ------------------------------------------------------------------ update
-    def moves_rows(self, n_new: int) -> bool:
-        """Whether inserting ``n_new`` more events moves the stored rows (`RowStore.reserve`:
-        compaction or growth) or may: then array views and store rows taken before change."""
-        return self.hi + int(n_new) - self.store.base > self.store.capacity
-
-    def update(self, events: np.ndarray, t_now: int | None = None) -> GraphDelta:
+    def update(
+        self, events: np.ndarray, t_now: int | None = None, keep_from: int | None = None
+    ) -> GraphDelta:
         """Expire events with ``t <= t_now - window_us``, then insert ``events`` (time-sorted).
 
         ``t_now`` defaults to the last event's time (or the previous t_now with no events).
+        ``keep_from``: a seq whose rows, and every later one's, a reader of the store as it was
+        still reads (the pipelined runtime's worker: the update before's expired and live
+        events); a move of the rows leaves them where they were (`RowStore.reserve`).
         """
         p = self.params
         if events.dtype != EVENT_DTYPE:
@@ -235,7 +241,8 @@ class IncrementalEventGraph:
         events = events[keep]
         n = int(events.shape[0])
         start = self.hi
-        self.store.reserve(start + n, keep_from=lo_old, written_until=start)
+        keep = lo_old if keep_from is None else min(lo_old, int(keep_from))
+        self.store.reserve(start + n, keep_from=keep, written_until=start)
         if n == 0:
             return GraphDelta(
                 (lo_old, self.lo), (start, start), dropped, self.t_now, researched, old_nbr
@@ -253,7 +260,11 @@ class IncrementalEventGraph:
         cols["nbr"][rows] = -1
         if self.per_pixel > 0 and self.k > 0:
             tg = self.tiles
-            parallel = n >= PARALLEL_MIN_EVENTS and tg.count > 1 and threads.apply() > 1
+            parallel = (
+                n >= PARALLEL_MIN_EVENTS
+                and tg.count > 1
+                and (threads.apply() > 1 or threads.lanes_share())
+            )
             t0 = time.perf_counter()
             run_tiles(
                 parallel, x, y, t, start, cols["t"], b, self.lo, self.fifo, self.fifo_ptr, self.fifo_t,

@@ -195,6 +195,7 @@ class _Conv:
         root = np.asarray(w.root, np.float32)[None]
         if self.kernel:  # entry 0 is the root weight, then cached offsets
             self.slot = np.full(self.side * self.side, -1, np.int64)
+            self._seen = np.zeros(self.slot.size, np.bool_)  # `missing_keys` scratch
             self.cache = np.zeros((16, self.c_in, self.c_out), np.float32)
             self.cache[0] = root[0]
             self.n_cached = 1
@@ -224,41 +225,47 @@ class _Conv:
         weight), building the kernel-mode offsets not cached yet."""
         if not self.kernel:  # the keys are the LUT's rows
             return key, self.table
-        is_root = key < 0
-        off = key[~is_root]
-        sl = self.slot[off]
-        missing = np.unique(off[sl < 0])
+        key = np.ascontiguousarray(key, np.int64)
+        missing = _ik.missing_keys(key, self.slot, self._seen)
         if missing.size:
+            entries = np.arange(self.n_cached, self.n_cached + missing.size)
             if self.n_cached + missing.size > self.max_entries:
-                wanted = np.unique(off)
+                wanted = np.unique(key[key >= 0])
                 if 1 + wanted.size > self.max_entries:  # more offsets than the cache holds
-                    return self._one_off(key, is_root, wanted, macs)
-                # full: keep the cached offsets this request uses (compacted), drop the others
-                have = wanted[self.slot[wanted] >= 0]
-                self.cache[1 : 1 + have.size] = self.cache[self.slot[have]]
-                self.slot[:] = -1
-                self.slot[have] = np.arange(1, 1 + have.size)
-                self.n_cached = 1 + have.size
-            need = self.n_cached + missing.size  # <= max_entries (else _one_off above)
+                    return self._one_off(key, key < 0, wanted, macs)
+                # full: the cached offsets this request does not use give their entries to
+                # the missing ones, in place (the entries it uses keep their matrices)
+                used = np.zeros(self.n_cached, np.bool_)
+                used[0] = True  # the root weight
+                used[self.slot[wanted[self.slot[wanted] >= 0]]] = True
+                self.slot[(self.slot < 0) | ~used[np.maximum(self.slot, 0)]] = -1
+                free = np.flatnonzero(~used)[: missing.size]
+                entries = np.concatenate(
+                    [free, np.arange(self.n_cached, self.n_cached + missing.size - free.size)]
+                )
+            need = max(self.n_cached, int(entries[-1]) + 1)  # <= max_entries
             if need > self.cache.shape[0]:
                 cap = self.cache.shape[0]
                 while cap < need:
                     cap *= 2
                 cap = min(cap, self.max_entries)
-                grown = np.zeros((cap, self.c_in, self.c_out), np.float32)
+                grown = np.empty((cap, self.c_in, self.c_out), np.float32)  # written before read
                 grown[: self.n_cached] = self.cache[: self.n_cached]
                 self.cache = grown
-            self._build(missing, self.cache[self.n_cached : need], macs)
-            self.slot[missing] = np.arange(self.n_cached, need)
+            self._build(missing, self.cache, macs, entries)
+            self.slot[missing] = entries
             self.n_cached = need
-        widx = np.zeros(key.size, np.int64)  # entry 0 of the cache is the root weight
-        widx[~is_root] = self.slot[off]
-        return widx, self.cache
+        return _ik.cached_slots(key, self.slot), self.cache  # entry 0: the root weight
 
-    def _build(self, offsets: np.ndarray, out: np.ndarray, macs: MacCounter) -> None:
-        """W(dx, dy) of the LUT keys ``offsets`` into ``out`` [len(offsets), C_in, C_out]."""
-        if out.shape[0] != offsets.size:  # the kernels do not check bounds
-            raise ValueError(f"{out.shape[0]} rows for {offsets.size} offsets")
+    def _build(
+        self, offsets: np.ndarray, out: np.ndarray, macs: MacCounter, rows: np.ndarray | None = None
+    ) -> None:
+        """W(dx, dy) of the LUT keys ``offsets`` into ``out[rows]`` (default: rows 0..n-1 of
+        ``out`` [>= n, C_in, C_out])."""
+        n = offsets.size
+        rows = np.arange(n, dtype=np.int64) if rows is None else rows.astype(np.int64, copy=False)
+        if rows.size != n or (n and (rows.min() < 0 or rows.max() >= out.shape[0])):
+            raise ValueError(f"rows {rows} for {n} offsets into {out.shape[0]}")  # no bound checks
         r = self.w.radius
         mdx, mdy = offsets // self.side - r, offsets % self.side - r
         index, weight = spline_basis(
@@ -267,11 +274,20 @@ class _Conv:
         )
         # W = sum_j B_j W_k(j) per offset, float64 in a fixed order (bit-equal to the einsum
         # it replaces, and independent of which offsets are built together)
-        build = _ik.basis_weights
-        if offsets.size >= 512 and threads.apply() > 1:  # offsets independent: same bits
-            build = _ik.basis_weights_parallel
-        build(index, weight, self.kernel64, out)
-        macs.add(f"{self.key}.lutbuild", offsets.size * 4 * self.c_in * self.c_out)
+        if n >= 64 and threads.lanes_share():  # in chunks either lane may take
+            bounds = np.linspace(0, n, min(n, 4 * threads.get_graph_threads()) + 1).astype(np.int64)
+
+            def chunk(c: int) -> None:
+                lo, hi = bounds[c], bounds[c + 1]
+                _ik.basis_weights(index[lo:hi], weight[lo:hi], self.kernel64, out, rows[lo:hi])
+
+            threads.run_each(chunk, bounds.size - 1)
+        else:
+            build = _ik.basis_weights
+            if n >= 512 and threads.apply() > 1:  # offsets independent: same bits
+                build = _ik.basis_weights_parallel
+            build(index, weight, self.kernel64, out, rows)
+        macs.add(f"{self.key}.lutbuild", n * 4 * self.c_in * self.c_out)
 
     def _one_off(
         self, key: np.ndarray, is_root: np.ndarray, wanted: np.ndarray, macs: MacCounter
@@ -550,6 +566,7 @@ class IncrementalGNN:
         # stats (completed when they are waited for); lazy stages 1..4 computed by reads and
         # not reported yet
         self._background: tuple[Future, UpdateStats] | None = None
+        self._worker_reads_from: int | None = None  # seq: the running worker's first row
         # stage 0's outputs of old rows (rows, values) computed while the worker runs
         self._deferred_out: tuple[np.ndarray, np.ndarray] | None = None
         self._unreported: tuple[dict[str, int], MacCounter] = ({}, MacCounter())
@@ -693,11 +710,9 @@ class IncrementalGNN:
         Pipelined mode: stages 1..4 run on the worker; the returned stats get their rows and
         MACs when they are waited for (by the next update, a read or ``flush``)."""
         g = self.graph
-        if self._background is not None and g.moves_rows(int(events.shape[0])):
-            self._wait_stages()  # the worker reads the rows the store is about to move
         before = self.macs.copy()
-        with self._part("graph_build"):
-            delta = g.update(events, t_now)
+        with self._part("graph_build"):  # a running worker reads rows from its update's e0 on
+            delta = g.update(events, t_now, keep_from=self._worker_reads_from)
         e0, e1 = delta.expired
         n0, n1 = delta.inserted
         rows: dict[str, int] = {}
@@ -773,18 +788,21 @@ class IncrementalGNN:
             return rows, macs
 
         self._background = (threads.run_beside(work), stats)
+        # the rows it reads: the update's expired and live events (stages 1..4: levels only)
+        self._worker_reads_from = None if pool1 is None else pool1.e0
 
     def _wait_stages(self) -> MacCounter:
         """Wait for the worker's stages 1..4 (pipelined mode); their rows and MACs join their
         update's stats and ``macs``. Returns those MACs (empty when none was running). The
         worker's errors raise here."""
         running, self._background = self._background, None
+        self._worker_reads_from = None
         if running is None:
             return MacCounter()
         future, stats = running
         try:
             with self._part("stages1_4_wait"):
-                done_rows, done_macs = future.result()
+                done_rows, done_macs = threads.wait_beside(future)
         finally:  # the event rows are whole again, whether the worker finished or failed
             self._write_deferred()
         self.macs.add_all(done_macs)
@@ -1349,14 +1367,17 @@ class IncrementalGNN:
         """An upper bound on ``nbytes()`` with at most ``max_window_events`` live events and
         ``max_batch_events`` per update.
 
-        The RowStore holds the previous window plus the new batch and doubles while that needs
-        more than half of it: capacity <= 4 (max_window + max_batch) rows (or the initial one).
+        The RowStore holds the previous window plus the new batch (pipelined: plus the batch
+        before, whose expired rows the worker reads) and doubles while that needs more than half
+        of it: capacity <= 4 (max_window + max_batch) rows, 4 (max_window + 2 max_batch)
+        pipelined (or the initial one).
         Frames: those stamped on live events (``max_frames``; default window / 1 ms + 2).
         Kernel-mode offset caches: at most ``cache_bytes`` each.
         """
         s = self.graph.store
         row = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in s.cols.values())
-        rows = max(self.capacity, 4 * (max_window_events + max_batch_events))
+        batches = 2 if self.pipeline else 1
+        rows = max(self.capacity, 4 * (max_window_events + batches * max_batch_events))
         fixed = self.graph.fixed_nbytes() + self.edge_count1.nbytes
         for lvl in self.levels:
             m = lvl.m

@@ -32,6 +32,9 @@ tests/test_incremental_gnn.py checks them against those sequences.
 * ``members_by_voxel``: live events of flagged voxels sorted by (voxel, seq), a stable
   counting sort (``argsort(kind="stable")``);
 * ``stable_order``: ``argsort(kind="stable")`` of voxel ids as a counting sort;
+* ``missing_keys`` / ``cached_slots``: a kernel-mode conv's LUT keys not in its offset cache
+  (sorted, distinct: ``np.unique(off[slot[off] < 0])``) and each key's cache entry (0 for the
+  root term), one pass each instead of masks over every edge;
 * ``basis_weights``: kernel-mode W(dx, dy) = sum_j B_j W_k(j) per offset (the einsum over a
   gathered [E, 4, C_in, C_out] float64 array it replaces, bit for bit);
 * ``pair_slots_range`` / ``pair_slots_of``: ``pair_slots`` of ``pair_keys_range`` /
@@ -410,14 +413,44 @@ def slot_pairs(slots, m, nx, nxy, ax, ay):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def basis_weights(index, weight, kernel64, out):  # pragma: no cover - compiled
-    """out[e] = float32(sum_j weight[e, j] kernel64[index[e, j]]), j = 0..3 in order, float64
-    (``np.einsum("ek,ekio->eio", weight, kernel64[index])`` without its [E, 4, C_in, C_out]
-    gather); each offset's matrix is computed on its own, whatever else is built with it."""
+def missing_keys(key, slot, seen):  # pragma: no cover - compiled
+    """int64 sorted distinct keys k >= 0 of ``key`` with ``slot[k] < 0`` (not cached).
+    ``seen`` bool [len(slot)], all False: scratch, all False again on return."""
+    found = np.empty(min(key.shape[0], slot.shape[0]), np.int64)
+    n = 0
+    for e in range(key.shape[0]):
+        k = key[e]
+        if k >= 0 and slot[k] < 0 and not seen[k]:
+            seen[k] = True
+            found[n] = k
+            n += 1
+    out = np.sort(found[:n])
+    for i in range(n):
+        seen[out[i]] = False
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def cached_slots(key, slot):  # pragma: no cover - compiled
+    """int64 [E]: ``slot[key[e]]``, 0 (the root weight's entry) where ``key[e] < 0``."""
+    out = np.zeros(key.shape[0], np.int64)
+    for e in range(key.shape[0]):
+        if key[e] >= 0:
+            out[e] = slot[key[e]]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def basis_weights(index, weight, kernel64, out, rows):  # pragma: no cover - compiled
+    """out[rows[e]] = float32(sum_j weight[e, j] kernel64[index[e, j]]), j = 0..3 in order,
+    float64 (``np.einsum("ek,ekio->eio", weight, kernel64[index])`` without its [E, 4, C_in,
+    C_out] gather, written to the rows ``rows`` of ``out``: the offset cache's free entries);
+    each offset's matrix is computed on its own, whatever else is built with it."""
     ci = kernel64.shape[1]
     co = kernel64.shape[2]
     acc = np.empty(co, np.float64)
     for e in range(index.shape[0]):
+        r = rows[e]
         for i in range(ci):
             acc[:] = 0.0
             for j in range(index.shape[1]):
@@ -426,7 +459,7 @@ def basis_weights(index, weight, kernel64, out):  # pragma: no cover - compiled
                 for o in range(co):
                     acc[o] += wj * kernel64[kj, i, o]
             for o in range(co):
-                out[e, i, o] = acc[o]
+                out[r, i, o] = acc[o]
 
 
 def voxel_columns(m: int, nx: int, nxy: int) -> np.ndarray:
@@ -549,12 +582,13 @@ def segment_max_parallel(
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def basis_weights_parallel(index, weight, kernel64, out):  # pragma: no cover - compiled
+def basis_weights_parallel(index, weight, kernel64, out, rows):  # pragma: no cover - compiled
     """`basis_weights` in parallel over offsets (each offset's matrix on its own: same bits)."""
     ci = kernel64.shape[1]
     co = kernel64.shape[2]
     for e in numba.prange(index.shape[0]):
         acc = np.empty(co, np.float64)
+        r = rows[e]
         for i in range(ci):
             acc[:] = 0.0
             for j in range(index.shape[1]):
@@ -563,7 +597,7 @@ def basis_weights_parallel(index, weight, kernel64, out):  # pragma: no cover - 
                 for o in range(co):
                     acc[o] += wj * kernel64[kj, i, o]
             for o in range(co):
-                out[e, i, o] = acc[o]
+                out[r, i, o] = acc[o]
 
 
 @numba.njit(cache=True, nogil=True)
