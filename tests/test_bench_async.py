@@ -54,6 +54,10 @@ def test_thread_scaling_identical(stream):
         assert sum(lanes.values()) == pytest.approx(t1, rel=1e-9)  # the lanes cover the update
         # the pipelined bound is at least the eager one: the worker's lane moves off the update
         assert st["parallel_fraction_structural_pipelined"] >= st["parallel_fraction_structural"]
+        two = st["pipelined_two_cores"]  # the worker's parts and the caller's pool 1 in series
+        worker = two["chain_ms"] - out["runs"]["1"]["stage_ms"]["pool1"]
+        assert two["caller_lane_ms"] + worker == pytest.approx(t1, rel=1e-9)
+        assert 1.0 <= two["speedup_unshared"] <= 2.0 + 1e-9
 
 
 def test_pipelined_stage_ms_adds_up_without_the_worker(stream):

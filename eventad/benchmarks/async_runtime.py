@@ -288,6 +288,16 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
         "parallel_ms": sum(serial[k] for k in par),
     }
     p_pipe = 1.0 - max(lanes["main_serial_ms"], lanes["worker_serial_ms"]) / t1 if t1 > 0 else 0.0
+    # two cores, each lane on its own: the worker's whole update k (its parts and the pooled
+    # stages' spline kernels; the first spline part is stage 0's) and the caller's pool 1 of
+    # update k+1 run one after the other (each writes what the other reads), and the caller's
+    # lane holds the rest; an update takes the longer. Only work one lane takes from the other
+    # (threads.run_each chunks) gets below it
+    splines = [k for k in parts if k.endswith(".spline")]
+    worker_ms = sum(serial[k] for k in parts if k in BESIDE_PARTS or k in splines[1:])
+    two = {"caller_lane_ms": t1 - worker_ms, "chain_ms": serial.get("pool1", 0.0) + worker_ms}
+    longer = max(two.values())
+    two["speedup_unshared"] = t1 / longer if longer > 0 else 1.0
     return {
         "threads": n,
         "stages": stages,
@@ -295,6 +305,7 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
         "parallel_fraction_structural": p_struct,
         "predicted_speedup_structural": {str(c): amdahl(p_struct, c) for c in PREDICT_CORES},
         "pipelined_lanes": lanes,
+        "pipelined_two_cores": two,
         "parallel_fraction_structural_pipelined": p_pipe,
         "predicted_speedup_structural_pipelined": {
             str(c): amdahl(p_pipe, c) for c in PREDICT_CORES

@@ -209,6 +209,12 @@ def format_human(r: dict) -> str:
                         f"{k} cores {v:.2f}x"
                         for k, v in st.get("predicted_speedup_structural_pipelined", {}).items()
                     )
+                    + (
+                        f"; 2 cores, lanes unshared <= {two['speedup_unshared']:.2f}x (caller "
+                        f"{two['caller_lane_ms']:.1f} ms, worker + pool 1 {two['chain_ms']:.1f} ms)"
+                        if (two := st.get("pipelined_two_cores"))
+                        else ""
+                    )
                 )
             st = model.get("stages")
             if st and label == "50 ms":

@@ -68,9 +68,10 @@ DEFAULT_CPU_PARALLEL_SOURCE = (
     "eventad bench async --configs tiny,paper --parts graph --repeats 5: "
     "events_per_s_pipelined['5ms'].parallel_fraction 0.48 (tiny) / 0.28 (paper), an earlier "
     "run 0.60 / 0.19, and 0.20 / 0.26 from 5 alternating 1-thread / pipelined runs (1.11x / "
-    "1.15x at 2 threads); the lowest, about 0.2; the runtime's structural upper bound (both "
-    "serial lanes overlapped, the split parts scaling perfectly) is 0.66 / 0.59; 2-core AMD "
-    "EPYC, an ideal parallel kernel 1.65-2.0x at 2 threads in the same runs, 2026-12-22"
+    "1.15x at 2 threads); with the lanes sharing cores, two runs 0.44 / 0.16 and 0.42 / 0.34; "
+    "about the lowest, 0.2; the runtime's structural upper bound (both serial lanes "
+    "overlapped, the split parts scaling perfectly) is 0.66 / 0.59; 2-core AMD EPYC, an ideal "
+    "parallel kernel 1.65-2.0x at 2 threads in the same runs, 2026-12-22"
 )
 
 #: the paper's own analysis (shared/reference/model.md, chips.md)

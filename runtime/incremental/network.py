@@ -46,16 +46,19 @@ thread, pool 1's second half (the pooled features and positions of the touched v
 stages 1..4 of an update run on a worker thread (runtime/core/threads.py ``run_beside``: it
 holds one core while it runs) and ``update`` returns after pool 1's structure (level-1 edges,
 member counts). The next update's search, row insertion and stage 0 run beside the worker, and
-it waits for it before its own pool 1 (which writes what the worker reads). What the worker
-reads of the event rows does not change under it: rows are only appended (beside the rows it
-reads), stage 0's new outputs of old rows are held back until it is done, and an update whose
-store would move rows waits for it first. Every read (``stage``, ``stage_hidden``, ``output``,
-``flush``, ``set_frame``) waits first. So the bits are those of the eager runtime
-(tests/test_exact_any_threads.py, with the worker held back as long as it can be). An update's
-``UpdateStats`` hold its stage 0 and pool 1 at once and its stages 1..4 once they are waited
-for (by the next update, a read, ``flush``, ``wait``), so read them after that. In lazy mode,
-stages 1..4 that a read computes are reported by the next ``update`` or ``flush``; in every
-mode the reports add up to ``macs``.
+it waits for it before its own pool 1 (which writes what the worker reads), meanwhile taking
+chunks of the worker's kernels; the worker, once done, takes chunks of the caller's
+(``threads.run_each``: the lanes share their cores). What the worker reads of the event rows
+does not change under it: rows are only appended (beside the rows it reads), stage 0's new
+outputs of old rows are held back until it is done, and a move of the rows keeps the worker's,
+from its update's first expired event on, where they were
+(``IncrementalEventGraph.update(keep_from=)``, ``RowStore.reserve``). Every read (``stage``,
+``stage_hidden``, ``output``, ``flush``, ``set_frame``) waits first. So the bits are those of
+the eager runtime (tests/test_exact_any_threads.py, with the worker held back as long as it can
+be). An update's ``UpdateStats`` hold its stage 0 and pool 1 at once and its stages 1..4 once
+they are waited for (by the next update, a read, ``flush``, ``wait``), so read them after
+that. In lazy mode, stages 1..4 that a read computes are reported by the next ``update`` or
+``flush``; in every mode the reports add up to ``macs``.
 
 Bookkeeping (CSR construction, voxel-pair counts, max pooling, members by voxel) runs in the
 numba kernels of runtime/incremental/update_kernels.py.
