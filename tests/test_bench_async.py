@@ -58,6 +58,19 @@ def test_thread_scaling_identical(stream):
         worker = two["chain_ms"] - out["runs"]["1"]["stage_ms"]["pool1"]
         assert two["caller_lane_ms"] + worker == pytest.approx(t1, rel=1e-9)
         assert 1.0 <= two["speedup_unshared"] <= 2.0 + 1e-9
+        lim = pipe["cpu_limit"]  # events/s = cores busy / CPU per event, in every run
+        for r in (out["runs"]["1"], pipe["run"]):
+            assert r["events_per_s"] * r["cpu_us_per_event"] / 1e6 == pytest.approx(
+                r["cores_busy"], rel=1e-9
+            )
+        cpu1 = out["runs"]["1"]["cpu_us_per_event"]
+        assert lim["events_per_s_limit"] == pytest.approx(lim["cores"] * 1e6 / cpu1, rel=1e-12)
+        busy_share = lim["cores_busy"] / lim["cores"]
+        assert lim["fraction_of_limit"] == pytest.approx(
+            busy_share / lim["cpu_per_event_vs_1_thread"], rel=1e-9
+        )
+        assert {"stage0", "stages1_4", "stages1_4_wait"} <= set(lim["parts"])
+        assert all(v["off_cpu_ms"] >= 0.0 and v["cpu_ms"] >= 0.0 for v in lim["parts"].values())
 
 
 def test_pipelined_stage_ms_adds_up_without_the_worker(stream):
@@ -70,3 +83,34 @@ def test_pipelined_stage_ms_adds_up_without_the_worker(stream):
     own = {k: v for k, v in own.items() if not k.endswith(".spline") or k.startswith("conv1")}
     assert sum(own.values()) == pytest.approx(sm["total"], rel=1e-9)
     assert all(v > -1e-3 for v in sm.values()), sm
+
+
+def test_stage_timer_counts_each_parts_own_thread_cpu():
+    """``cpu_seconds`` is the CPU time of the thread in the part: a part that sleeps on a worker
+    thread while the main thread computes shows its wall time off the CPU (a process-wide clock
+    would give it the main thread's CPU)."""
+    import threading
+    import time
+
+    from eventad.runtime.core.progress import StageTimer
+
+    timer = StageTimer(("never",))
+    stop = threading.Event()
+
+    def sleeper() -> None:
+        with timer.part("sleep"):
+            time.sleep(0.2)
+        stop.set()
+
+    t = threading.Thread(target=sleeper)
+    t.start()
+    with timer.part("spin"):
+        x = 0
+        while not stop.is_set():  # the main thread computes the whole time the worker sleeps
+            x += 1
+    t.join()
+    assert timer.seconds["never"] == timer.cpu_seconds["never"] == 0.0
+    assert timer.seconds["sleep"] >= 0.2
+    assert timer.cpu_seconds["sleep"] < 0.5 * timer.seconds["sleep"]
+    # one thread's CPU time never exceeds its wall time (clock resolution: 1 ms of slack)
+    assert 0.0 < timer.cpu_seconds["spin"] <= timer.seconds["spin"] + 1e-3

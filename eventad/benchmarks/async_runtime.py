@@ -110,7 +110,6 @@ def throughput(
     wall time then ends when the last update's stages are done, and their part times
     (``stages1_4`` and the pooled stages' spline kernels) overlap the others: ``stage_ms``
     "other" leaves them out, ``stages1_4_wait`` is what the updates waited for them."""
-    import os
     import time
 
     import numpy as np
@@ -144,14 +143,13 @@ def throughput(
     # exclusive parts of an update, timed by the runtime itself (network.UPDATE_PARTS); the
     # search is taken out of graph_build, the spline kernels out of stage0 / stages1_4 below
     gnn.timer = StageTimer(UPDATE_PARTS)
-    cpu0 = os.times()
+    cpu0 = time.process_time()  # every thread's CPU seconds (os.times ticks at 10 ms)
     wall = feed_updates(gnn, events, t_start, t_start + stream_us, micro_us, rec)
     t_a = time.perf_counter()
     gnn.wait()  # pipelined: the last update's stages 1..4
     wall += time.perf_counter() - t_a
-    cpu1 = os.times()
-    cpu_s = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
-    gnn.timer, parts = None, gnn.timer.seconds
+    cpu_s = time.process_time() - cpu0
+    gnn.timer, parts, part_cpu = None, gnn.timer.seconds, gnn.timer.cpu_seconds
     n = sum(r[1] for r in rec)
     ups = max(len(rec), 1)
     spline: dict[str, float] = {}
@@ -159,6 +157,10 @@ def throughput(
         stage = c.key.split(".")[0]
         spline[stage] = spline.get(stage, 0.0) + 1e3 * (c.seconds - sec0[c.key]) / ups
     stage_ms = {k: 1e3 * v / ups for k, v in parts.items()}
+    # CPU ms of the thread that ran each part (search and spline kernels inside their parts)
+    # and the part's wall ms off the CPU (waiting for the other lane, the lock or the OS)
+    stage_cpu_ms = {k: 1e3 * part_cpu.get(k, 0.0) / ups for k in parts}
+    stage_off_cpu_ms = {k: max(1e3 * v / ups - stage_cpu_ms[k], 0.0) for k, v in parts.items()}
     # the tiled neighbour search (parallel over column tiles) out of graph_build
     stage_ms["graph_build.search"] = 1e3 * (gnn.graph.search_seconds - search0) / ups
     stage_ms["graph_build"] -= stage_ms["graph_build.search"]
@@ -190,6 +192,9 @@ def throughput(
         # the process's CPU seconds over the updates' wall seconds: how many cores it kept busy
         # (OpenMP workers wait passively; a thread waiting for the interpreter lock is idle)
         "cores_busy": cpu_s / wall if wall else 0.0,
+        # the process's CPU microseconds per event (every thread): events_per_s x this / 1e6
+        # = cores_busy
+        "cpu_us_per_event": 1e6 * cpu_s / max(n, 1),
         "latency_ms": {
             "p50": float(np.percentile(lat, 50)),
             "p99": float(np.percentile(lat, 99)),
@@ -203,6 +208,8 @@ def throughput(
         "lut_layers": lut_keys,
         "window_events": gnn.graph.num_live,
         "stage_ms": stage_ms,
+        "stage_cpu_ms": stage_cpu_ms,
+        "stage_off_cpu_ms": stage_off_cpu_ms,
         "output_digest": _digest(gnn),
     }
 
@@ -377,6 +384,7 @@ def thread_scaling(
             "parallel_fraction_host_normalised": (
                 fit_fraction(1.0, 1.0 / speedup, host) if speedup and host > 1.05 else 0.0
             ),
+            "cpu_limit": cpu_limit(runs["1"], pipelined, n_max),
             "run": pipelined,
         }
     if n_max > 1:
@@ -402,6 +410,36 @@ def thread_scaling(
         "pipelined": pipelined,
         "identical": len(digests) == 1,
         "model": model,
+    }
+
+
+def cpu_limit(one: dict, run: dict, n: int) -> dict:
+    """What ``n`` cores could give at the 1-thread run's CPU cost per event, and why ``run``
+    (every core) gets less: events/s = (cores busy / CPU us per event) x 1e6, so
+    ``fraction_of_limit`` = (cores busy / n) / ``cpu_per_event_vs_1_thread``: the share of the
+    cores kept busy over how much more CPU an event costs when the work is split. Per part of
+    an update (``stage_ms`` keys of the timer): the CPU ms of its thread at 1 thread and in
+    ``run``, and ``run``'s wall ms off the CPU (``stage_off_cpu_ms``: waits for the other
+    lane, the interpreter lock or the OS)."""
+    cpu1 = one["cpu_us_per_event"]
+    limit = n * 1e6 / cpu1 if cpu1 > 0 else 0.0
+    return {
+        "cores": n,
+        "cpu_us_per_event_1_thread": cpu1,
+        "cpu_us_per_event": run["cpu_us_per_event"],
+        "cpu_per_event_vs_1_thread": run["cpu_us_per_event"] / cpu1 if cpu1 > 0 else 0.0,
+        "events_per_s_limit": limit,
+        "cores_busy": run["cores_busy"],
+        "fraction_of_limit": run["events_per_s"] / limit if limit else 0.0,
+        "parts": {
+            k: {
+                "cpu_ms_1_thread": one["stage_cpu_ms"].get(k, 0.0),
+                "cpu_ms": v,
+                "off_cpu_ms": run["stage_off_cpu_ms"].get(k, 0.0),
+            }
+            for k, v in run["stage_cpu_ms"].items()
+            if v > 0 or one["stage_cpu_ms"].get(k, 0.0) > 0
+        },
     }
 
 

@@ -14,7 +14,12 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   update beside the next one (``IncrementalGNN(pipeline=True)``), in the same alternation, and
   its speedups over 1 thread and over the eager run at every core, ``cores_busy`` (process CPU
   seconds / wall seconds of the 1-thread, eager and pipelined runs), Amdahl's p through it (and
-  host-normalised); ``stages.parallel_fraction_structural_pipelined``: 1 - (the longer serial
+  host-normalised), ``cpu_limit``: what every core gives at the 1-thread run's CPU
+  microseconds per event (``events_per_s_limit`` = cores x 1e6 / that) and the pipelined run's
+  ``fraction_of_limit`` = (cores busy / cores) / ``cpu_per_event_vs_1_thread``, with per part
+  of an update the CPU ms of its thread at 1 thread and pipelined and the pipelined wall ms off
+  the CPU (each run also holds ``cpu_us_per_event``, ``stage_cpu_ms`` and ``stage_off_cpu_ms``);
+  ``stages.parallel_fraction_structural_pipelined``: 1 - (the longer serial
   lane: the update's own thread or the worker's pool-1 features and stages 1..4) / the 1-thread
   time, with its predictions (``pipelined_lanes`` holds the lanes' 1-thread ms);
   ``scaling_model`` / ``scaling_model_5ms``: Amdahl's law fitted to the totals
@@ -216,6 +221,8 @@ def format_human(r: dict) -> str:
                         else ""
                     )
                 )
+            if pipe and (lim := pipe.get("cpu_limit")):
+                lines.append(f"        {label} " + _cpu_limit_line(lim))
             st = model.get("stages")
             if st and label == "50 ms":
                 lines.append(
@@ -257,6 +264,24 @@ def format_human(r: dict) -> str:
             )
     lines.append("inc/rec*: MAC ratio at a constant 0.5 Mev/s; MAC/ev: one event alone (DAGr)")
     return "\n".join(lines + [_format_detection(r)])
+
+
+def _cpu_limit_line(lim: dict) -> str:
+    """One line of ``cpu_limit``: the cores' limit at the 1-thread CPU cost, the pipelined
+    run's share of it (cores busy, CPU per event), the caller's wait and the worker's CPU."""
+    from eventad.benchmarks.async_runtime import BESIDE_PARTS
+
+    parts = lim["parts"]
+    wait = parts.get("stages1_4_wait", {}).get("off_cpu_ms", 0.0)
+    w1 = sum(parts.get(k, {}).get("cpu_ms_1_thread", 0.0) for k in BESIDE_PARTS)
+    wn = sum(parts.get(k, {}).get("cpu_ms", 0.0) for k in BESIDE_PARTS)
+    return (
+        f"{lim['cores']} cores at the 1-thread CPU cost ({lim['cpu_us_per_event_1_thread']:.2f} "
+        f"us/event): <= {lim['events_per_s_limit']:.0f} ev/s; pipelined "
+        f"{100 * lim['fraction_of_limit']:.0f}% of it (cores busy {lim['cores_busy']:.2f}, "
+        f"CPU per event {lim['cpu_per_event_vs_1_thread']:.2f}x); per update the caller waits "
+        f"{wait:.1f} ms off the CPU, the worker's parts take {w1:.1f} -> {wn:.1f} CPU ms"
+    )
 
 
 def _scaling_line(by_threads: dict, model: dict) -> str:

@@ -130,20 +130,27 @@ def from_args(args: Any) -> Progress:
 
 
 class StageTimer:
-    """Wall seconds per named part of a repeated computation, summed over calls (unrounded).
+    """Wall and CPU seconds per named part of a repeated computation, summed over calls
+    (unrounded).
 
     A runtime that accepts one (``IncrementalGNN.timer``) wraps each part of its work in
-    ``with timer.part(name):``; a benchmark reads ``seconds``. ``parts``: names reported even
-    when never entered (0.0)."""
+    ``with timer.part(name):``; a benchmark reads ``seconds`` (wall) and ``cpu_seconds`` (the
+    CPU time of the thread that ran the part, ``time.thread_time``: wall minus it is what the
+    part spent off the CPU, waiting for a lock, another thread or the OS). ``parts``: names
+    reported even when never entered (0.0). Parts run by different threads may share one
+    timer; each name is entered by one thread at a time."""
 
     def __init__(self, parts: tuple[str, ...] = ()) -> None:
         self.seconds: dict[str, float] = dict.fromkeys(parts, 0.0)
+        self.cpu_seconds: dict[str, float] = dict.fromkeys(parts, 0.0)
 
     @contextmanager
     def part(self, name: str) -> Iterator[None]:
-        """Add the wall seconds of the ``with`` body to ``seconds[name]`` (also on errors)."""
-        t0 = time.perf_counter()
+        """Add the wall and the thread's CPU seconds of the ``with`` body to ``seconds[name]``
+        and ``cpu_seconds[name]`` (also on errors)."""
+        c0, t0 = time.thread_time(), time.perf_counter()
         try:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.thread_time() - c0
