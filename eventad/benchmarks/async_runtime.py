@@ -354,12 +354,11 @@ def thread_scaling(
                     throughput(net, events, window_us, micro_us, t_start, stream_us, pipeline=pipe)
                 )
     runs = {}
-    for k, rs in all_runs.items():  # the run of median events/s, with median stage times
+    for k, rs in all_runs.items():  # the run of median events/s, with median part times
         order = sorted(rs, key=lambda r: r["events_per_s"])
         med = dict(order[len(order) // 2])
-        med["stage_ms"] = {
-            key: _median([r["stage_ms"][key] for r in rs]) for key in rs[0]["stage_ms"]
-        }
+        for field in ("stage_ms", "stage_cpu_ms", "stage_off_cpu_ms"):
+            med[field] = {key: _median([r[field][key] for r in rs]) for key in rs[0][field]}
         med["events_per_s_repeats"] = [r["events_per_s"] for r in rs]
         runs[k] = med
     digests = {r["output_digest"] for rs in all_runs.values() for r in rs}
