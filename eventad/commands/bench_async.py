@@ -18,7 +18,8 @@ of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
   microseconds per event (``events_per_s_limit`` = cores x 1e6 / that) and the pipelined run's
   ``fraction_of_limit`` = (cores busy / cores) / ``cpu_per_event_vs_1_thread``, with per part
   of an update (medians over the repeats) the CPU ms of its thread at 1 thread and pipelined and
-  the pipelined wall ms off the CPU (each run also holds ``cpu_us_per_event``, ``stage_cpu_ms`` and ``stage_off_cpu_ms``);
+  the pipelined wall ms off the CPU (each run also holds ``cpu_us_per_event``,
+  ``stage_cpu_ms`` and ``stage_off_cpu_ms``);
   ``stages.parallel_fraction_structural_pipelined``: 1 - (the longer serial
   lane: the update's own thread or the worker's pool-1 features and stages 1..4) / the 1-thread
   time, with its predictions (``pipelined_lanes`` holds the lanes' 1-thread ms);
