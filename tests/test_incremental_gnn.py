@@ -685,6 +685,50 @@ def test_kernel_mode_offset_cache_when_full_keeps_what_the_request_uses(net, rng
         assert macs.counts.get("t.lutbuild", 0) == built1
 
 
+def test_kernel_mode_offset_cache_reuses_the_least_recently_used_entries(net, rng):
+    """A full cache gives the entries of the offsets used longest ago to the missing ones and
+    keeps every other entry: after requests A, B, C (C overflows by 6), B is still cached and A
+    lost exactly 6 offsets. (Dropping every offset C does not use rebuilt all of B.)"""
+    from eventad.runtime.incremental.network import MacCounter, _Conv
+
+    w = net.stages[1].conv_a
+    ci, co = w.root.shape
+    p = net.params
+    small = _Conv(w, "t", p.width, p.height, cache_bytes=40 * 4 * ci * co)  # 40 entries
+    big = _Conv(w, "t", p.width, p.height)
+    assert small.max_entries == 40
+    side = 2 * w.radius + 1
+    a, b, c = np.split(rng.choice(side * side, 45, replace=False), [20, 35])
+    macs = MacCounter()
+
+    def built(key) -> int:
+        before = macs.counts.get("t.lutbuild", 0)
+        idx_s, tab_s = small.weights_of_keys(key, macs)
+        idx_b, tab_b = big.weights_of_keys(key, MacCounter())
+        np.testing.assert_array_equal(tab_s[idx_s], tab_b[idx_b])
+        return (macs.counts.get("t.lutbuild", 0) - before) // (4 * ci * co)
+
+    assert (built(a), built(b)) == (20, 15)  # 1 + 35 entries in use
+    assert built(c) == 10  # 4 free entries, then 6 of A's
+    assert small.n_cached == 40
+    assert built(b) == 0
+    assert built(a) == 6  # into 6 of C's entries (C used before B)
+    assert built(np.concatenate([b, c])) == 6  # C's 6, into A's entries
+    assert small.n_cached <= small.max_entries
+
+
+def test_offset_cache_size_is_an_option_and_checked(net):
+    from eventad.runtime.core.errors import InputError
+    from eventad.runtime.incremental.network import IncrementalGNN
+
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(InputError, match="offset_cache_mb"):
+            IncrementalGNN(net, 50_000, offset_cache_mb=bad)
+    small = IncrementalGNN(net, 50_000, offset_cache_mb=1)
+    conv = next(c for pair in small.convs for c in pair if c.kernel)
+    assert conv.max_entries == max(16, (1 << 20) // (4 * conv.c_in * conv.c_out))
+
+
 def test_kernel_mode_request_larger_than_the_offset_cache(net, rng):
     """One request with more distinct offsets than the cache holds (dagr-l's 128x128 layers
     hold 256 in 16 MiB; a pooled level asks for more): a table of that request only, equal to

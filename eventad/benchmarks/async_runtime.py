@@ -328,7 +328,14 @@ def stage_scaling(serial: dict, parallel: dict, n: int, host_speedup: float) -> 
 
 
 def thread_scaling(
-    net, events, window_us: int, micro_us: int, t_start: int, stream_us: int, repeats: int = 1
+    net,
+    events,
+    window_us: int,
+    micro_us: int,
+    t_start: int,
+    stream_us: int,
+    repeats: int = 1,
+    warm_us: int = 100_000,
 ) -> dict:
     """``throughput`` at 1 thread and at every core (numba kernels), alternating ``repeats``
     times (medians), the outputs compared bitwise, and Amdahl's model: from the totals,
@@ -337,7 +344,7 @@ def thread_scaling(
     in the same run. With more than one core, every core pipelined too
     (`IncrementalGNN(pipeline=True)`: stages 1..4 beside the next update), in the same
     alternation: ``pipelined`` holds that run and its speedups over 1 thread and over the
-    eager run at every core."""
+    eager run at every core. ``warm_us``: stream each run processes before it is timed."""
     from eventad.benchmarks import parallel_probe
     from eventad.runtime.core import threads as graph_threads
 
@@ -351,7 +358,9 @@ def thread_scaling(
         for key, k, pipe in modes:
             with graph_threads.use_threads(k):
                 all_runs[key].append(
-                    throughput(net, events, window_us, micro_us, t_start, stream_us, pipeline=pipe)
+                    throughput(
+                        net, events, window_us, micro_us, t_start, stream_us, warm_us, pipeline=pipe
+                    )
                 )
     runs = {}
     for k, rs in all_runs.items():  # the run of median events/s, with median part times
@@ -820,8 +829,13 @@ def run_all(
     graph: bool = True,
     simulate_at=None,
     repeats: int = 3,
+    warm_s: float = 1.0,
 ) -> dict:
     """Every measurement above; the JSON result.
+
+    Each throughput run first processes ``warm_s`` of stream untimed: compilation, and the
+    kernel-mode offset caches filled as a running deployment has them (from empty they build
+    most offsets of the first second).
 
     Each config's stream is the seed-0 rush-out clip simulated at that config's sensor size
     (``simulate_at(width, height)`` -> clip folder; clip_dirs[0] where the sizes match)."""
@@ -838,6 +852,7 @@ def run_all(
             "events": int(ev.size),
             "mean_rate_hz": float(ev.size / ((ev["t"][-1] - ev["t"][0]) / 1e6)),
         },
+        "warm_s": float(warm_s),
         "configs": {},
     }
     streams: dict = {}
@@ -881,10 +896,11 @@ def run_all(
         stream_us = int(stream_s * 1e6)
         sm = stream_at(b.config.sensor.width, b.config.sensor.height)
         ev, t_mid, const, local = sm["events"], sm["t_mid"], sm["const"], sm["local"]
-        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us, repeats)
-        by_threads_5 = thread_scaling(net, ev, window, 5_000, t_mid, stream_us, repeats)
+        warm = int(warm_s * 1e6)
+        by_threads = thread_scaling(net, ev, window, 50_000, t_mid, stream_us, repeats, warm)
+        by_threads_5 = thread_scaling(net, ev, window, 5_000, t_mid, stream_us, repeats, warm)
         n_max = str(max(by_threads["threads"]))
-        runs = {"1ms": throughput(net, ev, window, 1_000, t_mid, stream_us)}
+        runs = {"1ms": throughput(net, ev, window, 1_000, t_mid, stream_us, warm)}
         runs["5ms"] = by_threads_5["runs"][n_max]
         runs["50ms"] = by_threads["runs"][n_max]
         r5 = runs["5ms"]

@@ -3,7 +3,9 @@
 Arguments, the run and the table only; the measurements are eventad/benchmarks/async_runtime.py.
 
 Measured per config (tiny, paper; bundles exported from random init unless given) on the events
-of a simulated rush-out clip (seed 0), graph branch only unless said otherwise:
+of a simulated rush-out clip (seed 0), graph branch only unless said otherwise; every
+throughput run first processes ``--warm-s`` of stream untimed (``warm_s``: compilation, and
+the kernel-mode offset caches filled as in a running deployment):
 
 * ``events_per_s``: events processed per wall second at full speed into the config's window at
   50 ms micro-batches on every core; ``events_per_s_by_threads`` {"1", "<cores>"} the same at 1
@@ -90,6 +92,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="stream seconds per throughput run (default 0.5)",
     )
     p.add_argument(
+        "--warm-s",
+        type=float,
+        default=1.0,
+        help="stream seconds each throughput run processes before it is timed, so the "
+        "kernel-mode offset caches are filled as in a running deployment (default 1.0)",
+    )
+    p.add_argument(
         "--repeats",
         type=int,
         default=3,
@@ -163,6 +172,7 @@ def run(args: argparse.Namespace) -> dict:
             batch_runtime=not args.skip_batch_runtime,
             graph="graph" in parts,
             repeats=max(1, args.repeats),
+            warm_s=args.warm_s,
         )
     result["kind"] = "async"
     result["load_average"] = list(os.getloadavg())

@@ -174,17 +174,26 @@ class UpdateStats:
         }
 
 
+#: MiB of W(dx, dy) matrices cached per kernel-mode spline conv (`IncrementalGNN`)
+DEFAULT_OFFSET_CACHE_MB = 16.0
+
+
 class _Conv:
     """One folded spline conv: per-offset weight matrices W(dx, dy) and its MAC key prefix.
 
     Mode "lut": the bundle's table. Mode "kernel": W(dx, dy) = sum_k B_k(e(dx, dy)) W_k is
     computed the first time an offset occurs and cached (at most ``cache_bytes``; when full,
-    the offsets the current request does not use are dropped), so a message costs C_in x C_out
-    as with a LUT.
+    the least recently used offsets the current request does not use give their entries to
+    the missing ones), so a message costs C_in x C_out as with a LUT.
     """
 
     def __init__(
-        self, w: SplineWeights, key: str, width: int, height: int, cache_bytes: int = 16 << 20
+        self,
+        w: SplineWeights,
+        key: str,
+        width: int,
+        height: int,
+        cache_bytes: int = int(DEFAULT_OFFSET_CACHE_MB * (1 << 20)),
     ) -> None:
         self.w = w
         self.key = key
@@ -203,6 +212,11 @@ class _Conv:
             self.cache[0] = root[0]
             self.n_cached = 1
             self.max_entries = max(16, cache_bytes // (4 * self.c_in * self.c_out))
+            # per entry: its LUT key (-1: the root weight, or free) and the request that last
+            # used it (least recently used entries are reused first when the cache is full)
+            self.entry_key = np.full(self.max_entries, -1, np.int64)
+            self.last_use = np.zeros(self.max_entries, np.int64)
+            self.requests = 0
             self.kernel64 = w.table.astype(np.float64)
         else:  # the bundle's LUT with the root weight appended
             self.table = np.ascontiguousarray(np.concatenate([w.table, root]), np.float32)
@@ -211,13 +225,18 @@ class _Conv:
         self.root_key = _ik.ROOT_KEY if self.kernel else self.root_index
 
     def nbytes(self) -> int:
-        return int(self.cache.nbytes + self.slot.nbytes) if self.kernel else 0
+        if not self.kernel:
+            return 0
+        return int(
+            self.cache.nbytes + self.slot.nbytes + self.entry_key.nbytes + self.last_use.nbytes
+        )
 
     def max_nbytes(self) -> int:
         """Largest ``nbytes`` the offset cache can reach."""
         if not self.kernel:
             return 0
-        return int(self.max_entries * self.c_in * self.c_out * 4 + self.slot.nbytes)
+        per_entry = self.c_in * self.c_out * 4 + self.entry_key.itemsize + self.last_use.itemsize
+        return int(self.max_entries * per_entry + self.slot.nbytes)
 
     def weights(self, dx: np.ndarray, dy: np.ndarray, macs: MacCounter):
         """(index [E], table [T, C_in, C_out]) with table[index[e]] = W(dx_e, dy_e)."""
@@ -230,22 +249,14 @@ class _Conv:
             return key, self.table
         key = np.ascontiguousarray(key, np.int64)
         missing = _ik.missing_keys(key, self.slot, self._seen)
+        self.requests += 1
         if missing.size:
             entries = np.arange(self.n_cached, self.n_cached + missing.size)
             if self.n_cached + missing.size > self.max_entries:
                 wanted = np.unique(key[key >= 0])
                 if 1 + wanted.size > self.max_entries:  # more offsets than the cache holds
                     return self._one_off(key, key < 0, wanted, macs)
-                # full: the cached offsets this request does not use give their entries to
-                # the missing ones, in place (the entries it uses keep their matrices)
-                used = np.zeros(self.n_cached, np.bool_)
-                used[0] = True  # the root weight
-                used[self.slot[wanted[self.slot[wanted] >= 0]]] = True
-                self.slot[(self.slot < 0) | ~used[np.maximum(self.slot, 0)]] = -1
-                free = np.flatnonzero(~used)[: missing.size]
-                entries = np.concatenate(
-                    [free, np.arange(self.n_cached, self.n_cached + missing.size - free.size)]
-                )
+                entries = self._evict(wanted, missing.size)
             need = max(self.n_cached, int(entries[-1]) + 1)  # <= max_entries
             if need > self.cache.shape[0]:
                 cap = self.cache.shape[0]
@@ -257,8 +268,26 @@ class _Conv:
                 self.cache = grown
             self._build(missing, self.cache, macs, entries)
             self.slot[missing] = entries
+            self.entry_key[entries] = missing
             self.n_cached = need
-        return _ik.cached_slots(key, self.slot), self.cache  # entry 0: the root weight
+        index = _ik.cached_slots(key, self.slot)
+        self.last_use[index] = self.requests
+        return index, self.cache  # entry 0: the root weight
+
+    def _evict(self, wanted: np.ndarray, n_missing: int) -> np.ndarray:
+        """Entries for ``n_missing`` offsets in a full cache: the entries never used, then the
+        least recently used of those this request does not use (``wanted``: its offsets,
+        sorted), which stop being cached; the entries it uses keep their matrices."""
+        spare = np.arange(self.n_cached, self.max_entries)
+        used = np.zeros(self.n_cached, np.bool_)
+        used[0] = True  # the root weight
+        used[self.slot[wanted[self.slot[wanted] >= 0]]] = True
+        candidates = np.flatnonzero(~used)
+        order = np.argsort(self.last_use[candidates], kind="stable")  # oldest first
+        victims = np.sort(candidates[order[: n_missing - spare.size]])
+        self.slot[self.entry_key[victims]] = -1
+        self.entry_key[victims] = -1
+        return np.concatenate([victims, spare])
 
     def _build(
         self, offsets: np.ndarray, out: np.ndarray, macs: MacCounter, rows: np.ndarray | None = None
@@ -515,7 +544,9 @@ class IncrementalGNN:
     neighbour search's column tiles (runtime/graph/tiled_search.py; any count gives the same
     bits, as does any thread count). ``pipeline``: pool 1's features and stages 1..4 of an
     update run beside the next update on a worker thread (module docstring; same bits, eager
-    mode only; with one graph thread it runs as the eager runtime).
+    mode only; with one graph thread it runs as the eager runtime). ``offset_cache_mb``: the
+    W(dx, dy) cache of each kernel-mode spline conv, MiB (least recently used offsets are
+    rebuilt first; values do not depend on it, only how many offsets are built).
     """
 
     def __init__(
@@ -527,7 +558,12 @@ class IncrementalGNN:
         lazy: bool = False,
         tiles: int | None = None,
         pipeline: bool = False,
+        offset_cache_mb: float = DEFAULT_OFFSET_CACHE_MB,
     ) -> None:
+        if not offset_cache_mb > 0:
+            raise InputError(
+                "offset_cache_mb", "", expected="a size > 0 (MiB)", got=repr(offset_cache_mb)
+            )
         if frame_policy not in FRAME_POLICIES:
             raise InputError(
                 "frame_policy", "", expected=" or ".join(FRAME_POLICIES), got=repr(frame_policy)
@@ -580,10 +616,11 @@ class IncrementalGNN:
         self.tiles = tiles  # column tiles of the neighbour search (None: the graph's default)
         p = net.params
         self.width, self.height = p.width, p.height
+        cache_bytes = int(offset_cache_mb * (1 << 20))
         self.convs = [
             (
-                _Conv(st.conv_a, f"{st.name}.conv_a", p.width, p.height),
-                _Conv(st.conv_b, f"{st.name}.conv_b", p.width, p.height),
+                _Conv(st.conv_a, f"{st.name}.conv_a", p.width, p.height, cache_bytes),
+                _Conv(st.conv_b, f"{st.name}.conv_b", p.width, p.height, cache_bytes),
             )
             for st in net.stages
         ]

@@ -440,26 +440,30 @@ def cached_slots(key, slot):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(inline="always")
+def _basis_weight_one(index, weight, kernel64, out, rows, e):  # pragma: no cover - compiled
+    """`basis_weights` of offset ``e``: out[rows[e]] = float32(((0 + b0 W0) + b1 W1) + b2 W2)
+    + b3 W3), float64, in one pass over its four kernels (no accumulator array in between)."""
+    b0, b1, b2, b3 = weight[e, 0], weight[e, 1], weight[e, 2], weight[e, 3]
+    k0, k1 = kernel64[index[e, 0]], kernel64[index[e, 1]]
+    k2, k3 = kernel64[index[e, 2]], kernel64[index[e, 3]]
+    dst = out[rows[e]]
+    for i in range(kernel64.shape[1]):
+        for o in range(kernel64.shape[2]):
+            dst[i, o] = (((0.0 + b0 * k0[i, o]) + b1 * k1[i, o]) + b2 * k2[i, o]) + b3 * k3[i, o]
+
+
 @numba.njit(cache=True, nogil=True)
 def basis_weights(index, weight, kernel64, out, rows):  # pragma: no cover - compiled
     """out[rows[e]] = float32(sum_j weight[e, j] kernel64[index[e, j]]), j = 0..3 in order,
     float64 (``np.einsum("ek,ekio->eio", weight, kernel64[index])`` without its [E, 4, C_in,
     C_out] gather, written to the rows ``rows`` of ``out``: the offset cache's free entries);
-    each offset's matrix is computed on its own, whatever else is built with it."""
-    ci = kernel64.shape[1]
-    co = kernel64.shape[2]
-    acc = np.empty(co, np.float64)
+    each offset's matrix is computed on its own, whatever else is built with it. Degree-1
+    2-D splines: four basis functions per offset (ValueError otherwise)."""
+    if index.shape[1] != 4 or weight.shape[1] != 4:
+        raise ValueError("basis_weights: four basis functions per offset expected")
     for e in range(index.shape[0]):
-        r = rows[e]
-        for i in range(ci):
-            acc[:] = 0.0
-            for j in range(index.shape[1]):
-                wj = weight[e, j]
-                kj = index[e, j]
-                for o in range(co):
-                    acc[o] += wj * kernel64[kj, i, o]
-            for o in range(co):
-                out[r, i, o] = acc[o]
+        _basis_weight_one(index, weight, kernel64, out, rows, e)
 
 
 def voxel_columns(m: int, nx: int, nxy: int) -> np.ndarray:
@@ -584,20 +588,10 @@ def segment_max_parallel(
 @numba.njit(cache=True, nogil=True, parallel=True)
 def basis_weights_parallel(index, weight, kernel64, out, rows):  # pragma: no cover - compiled
     """`basis_weights` in parallel over offsets (each offset's matrix on its own: same bits)."""
-    ci = kernel64.shape[1]
-    co = kernel64.shape[2]
+    if index.shape[1] != 4 or weight.shape[1] != 4:
+        raise ValueError("basis_weights: four basis functions per offset expected")
     for e in numba.prange(index.shape[0]):
-        acc = np.empty(co, np.float64)
-        r = rows[e]
-        for i in range(ci):
-            acc[:] = 0.0
-            for j in range(index.shape[1]):
-                wj = weight[e, j]
-                kj = index[e, j]
-                for o in range(co):
-                    acc[o] += wj * kernel64[kj, i, o]
-            for o in range(co):
-                out[r, i, o] = acc[o]
+        _basis_weight_one(index, weight, kernel64, out, rows, e)
 
 
 @numba.njit(cache=True, nogil=True)
