@@ -81,8 +81,7 @@ def measure(args: argparse.Namespace, tmp: Path) -> dict:
         by_conv = dict.fromkeys(size, 0)
         for a, e in zip(ticks[:-1], ticks[1:]):
             rec: list = []
-            feed_updates(gnn, events, int(a), int(e), step, rec)
-            gnn.wait()
+            feed_updates(gnn, events, int(a), int(e), step, rec)  # eager: stats complete
             n = 0
             for *_, stats in rec:
                 for key, macs in stats.macs.counts.items():

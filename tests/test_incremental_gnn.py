@@ -721,7 +721,7 @@ def test_offset_cache_size_is_an_option_and_checked(net):
     from eventad.runtime.core.errors import InputError
     from eventad.runtime.incremental.network import IncrementalGNN
 
-    for bad in (0, -1.0, float("nan")):
+    for bad in (0, -1.0, float("nan"), float("inf")):
         with pytest.raises(InputError, match="offset_cache_mb"):
             IncrementalGNN(net, 50_000, offset_cache_mb=bad)
     small = IncrementalGNN(net, 50_000, offset_cache_mb=1)

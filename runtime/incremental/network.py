@@ -82,6 +82,7 @@ skipped by the kernel but still counted. Pooling, sampling, bias and ReLU count 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import Future
@@ -560,9 +561,9 @@ class IncrementalGNN:
         pipeline: bool = False,
         offset_cache_mb: float = DEFAULT_OFFSET_CACHE_MB,
     ) -> None:
-        if not offset_cache_mb > 0:
+        if not 0 < offset_cache_mb < math.inf:
             raise InputError(
-                "offset_cache_mb", "", expected="a size > 0 (MiB)", got=repr(offset_cache_mb)
+                "offset_cache_mb", "", expected="a finite size > 0 (MiB)", got=repr(offset_cache_mb)
             )
         if frame_policy not in FRAME_POLICIES:
             raise InputError(
